@@ -1,0 +1,188 @@
+"""MakeGraspStation: the simulated tactile ShadowHand world with the ports a controller talks to.
+
+In the style of RussTedrake/manipulation's `MakeHardwareStation`: one function builds the station from a
+scenario; `hardware=True` will build an LCM interface exporting the same ports (a later issue).
+
+Exported ports (the same names in simulation and on hardware):
+  inputs:
+    hand.desired_state: s_d (29) = [p_WP, q_WP (wxyz), j (22)], PD targets of the root and the joints.
+  outputs:
+    hand.state_estimated (29), hand.velocity_estimated (28: w_WP, v_WP, j_dot)
+    tactile.force (6, N), tactile.intensity (6, [0,1]), tactile.in_contact (6, 0/1),
+    tactile.contact_points_W (18, m), tactile.patch (12: area m^2, peak pressure Pa per pad)
+    object.point_cloud (PointCloud, xyz + rgb, world frame; rendered on demand, ~0.1 s)
+    camera_<name>.rgb_image, camera_<name>.depth_image
+  simulation only (ground truth, for evaluation and data collection):
+    hand.point_cloud ((M, 4) x y z part, world), plant.contact_results, plant.body_poses, plant.state
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.geometry import (
+    AddContactMaterial,
+    AddRigidHydroelasticProperties,
+    Box,
+    Meshcat,
+    ProximityProperties,
+)
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction
+from pydrake.systems.framework import Diagram, DiagramBuilder
+
+from adadex_drake.diagrams.cameras import AddObjectCameras
+from adadex_drake.hand.model import AddShadowHand, HandModel, apply_hand_collision_filters
+from adadex_drake.objects.object_model import ObjectModel, body_name
+from adadex_drake.objects.registry import drake_model_path
+from adadex_drake.perception_config import default_cameras
+from adadex_drake.scenario import Scenario
+from adadex_drake.systems.hand_point_cloud import HandPointCloud
+from adadex_drake.systems.hand_state_io import HandDesiredStateToPlant, HandStateEstimator
+from adadex_drake.systems.tactile_sensor import TactileSensor
+
+# Non-convex categories need a convex decomposition to keep their shape under point contact.
+_NONCONVEX_CATEGORIES = {"mug", "bowl", "torus", "lblock", "tool", "bottle"}
+
+
+def object_collision_mode(scenario: Scenario, category: str) -> str:
+    if scenario.object_collision != "auto":
+        return scenario.object_collision
+    if scenario.contact == "point" and category in _NONCONVEX_CATEGORIES:
+        return "convex_decomposition"
+    return "mesh"
+
+
+class GraspStation(Diagram):
+    """The station diagram plus handles for set-up code (the ports are the interface for controllers)."""
+
+    def __init__(self):
+        super().__init__()
+        self.scenario: Scenario | None = None
+        self.plant = None
+        self.scene_graph = None
+        self.hand: HandModel | None = None
+        self.object_model: ObjectModel | None = None
+        self.object_body = None
+        self.desired_to_plant: HandDesiredStateToPlant | None = None
+        self.meshcat: Meshcat | None = None
+
+    def plant_context(self, station_context):
+        """The plant's context inside this station's context (the station may be nested in a pipeline)."""
+        return self.GetMutableSubsystemContext(self.plant, station_context)
+
+    def set_root_chart(self, station_context, X_WR: RigidTransform) -> None:
+        """Re-centres the hand's root chart (plant and command converter together), keeping the pose."""
+        self.hand.set_root_chart(self.plant_context(station_context), X_WR)
+        self.desired_to_plant.set_chart(self.GetMutableSubsystemContext(self.desired_to_plant, station_context), X_WR)
+
+    def place_object(self, station_context, rng: np.random.Generator) -> RigidTransform:
+        """Puts the object upright on the table at a random xy (disc of `xy_jitter`) and yaw; returns X_WO."""
+        pl = self.scenario.placement
+        r = pl.xy_jitter * np.sqrt(rng.uniform())
+        a = rng.uniform(0, 2 * np.pi)
+        xy = np.asarray(pl.center_xy, dtype=float) + r * np.array([np.cos(a), np.sin(a)])
+        yaw = rng.uniform(-pl.yaw_range, pl.yaw_range)
+        # 0.5 mm above the table so the first contact step does not start in penetration.
+        z = self.scenario.table.top_z - self.object_model.bottom_z + 5e-4
+        X_WO = RigidTransform(RotationMatrix.MakeZRotation(yaw), [xy[0], xy[1], z])
+        self.plant.SetFreeBodyPose(self.plant_context(station_context), self.object_body, X_WO)
+        return X_WO
+
+    def object_pose(self, station_context) -> RigidTransform:
+        return self.object_body.EvalPoseInWorld(self.plant_context(station_context))
+
+
+def _add_table(plant, table) -> None:
+    size = np.asarray(table.size, dtype=float)
+    X_WT = RigidTransform([0.0, 0.0, table.top_z - size[2] / 2])
+    props = ProximityProperties()
+    # Rigid hydroelastic: the compliant fingertips make hydroelastic contact with it; object-table contact
+    # (rigid-rigid) falls back to point contact, which is cheap.
+    AddRigidHydroelasticProperties(0.01, props)
+    AddContactMaterial(friction=CoulombFriction(table.friction, table.friction), properties=props)
+    shape = Box(*size)
+    plant.RegisterCollisionGeometry(plant.world_body(), X_WT, shape, "table_collision", props)
+    plant.RegisterVisualGeometry(plant.world_body(), X_WT, shape, "table_visual", [0.76, 0.70, 0.60, 1.0])
+
+
+def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hardware: bool = False) -> GraspStation:
+    """Builds the grasp station for `scenario`.
+
+    Args:
+      scenario: a validated Scenario (see `adadex_drake.scenario.load_scenario`).
+      meshcat: if given, the station publishes its geometry and contact forces there.
+      hardware: build the LCM hardware interface instead of the simulation (not implemented yet).
+    Returns:
+      A GraspStation diagram with the ports listed in this module's docstring.
+    """
+    if hardware:
+        raise NotImplementedError("MakeGraspStation(hardware=True): the LCM hardware interface is not built yet "
+                                  "(tracked as the hardware-mode issue); use the simulated station")
+    scenario.validate()
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(scenario.plant, builder)
+    plant.set_name("plant")
+
+    _add_table(plant, scenario.table)
+    hand = AddShadowHand(plant)
+    from adadex_drake.objects.registry import resolve_object  # category decides the collision mode
+
+    category = resolve_object(scenario.object, scale=scenario.object_scale).category
+    model, sdf = drake_model_path(scenario.object, scale=scenario.object_scale,
+                                  collision=object_collision_mode(scenario, category))
+    Parser(plant, "object").AddModels(str(sdf))
+    apply_hand_collision_filters(hand, scene_graph)
+    plant.Finalize()
+
+    desired = builder.AddNamedSystem("hand_desired_to_plant", HandDesiredStateToPlant(hand))
+    builder.Connect(desired.get_plant_desired_state_output_port(), plant.get_desired_state_input_port(hand.instance))
+    estimator = builder.AddNamedSystem("hand_state_estimator", HandStateEstimator(hand))
+    builder.Connect(plant.get_body_poses_output_port(), estimator.GetInputPort("body_poses"))
+    builder.Connect(plant.get_body_spatial_velocities_output_port(), estimator.GetInputPort("body_spatial_velocities"))
+    builder.Connect(plant.get_state_output_port(hand.instance), estimator.GetInputPort("hand_state"))
+
+    tactile = builder.AddNamedSystem("tactile_sensor", TactileSensor(plant, hand, scenario.tactile))
+    builder.Connect(plant.get_contact_results_output_port(), tactile.get_contact_results_input_port())
+
+    hand_cloud = builder.AddNamedSystem("hand_point_cloud", HandPointCloud(hand))
+    builder.Connect(plant.get_body_poses_output_port(), hand_cloud.GetInputPort("body_poses"))
+
+    cloud_cfg = scenario.point_cloud
+    cloud_cfg.table_top_z = scenario.table.top_z
+    target = [*scenario.placement.center_xy, scenario.table.top_z + 0.06]
+    cameras = list(scenario.cameras) or default_cameras(scenario.table.top_z, target)
+    extractor, sensors = AddObjectCameras(builder, plant=plant, scene_graph=scene_graph, cameras=cameras,
+                                          config=cloud_cfg)
+
+    builder.ExportInput(desired.get_desired_state_input_port(), "hand.desired_state")
+    builder.ExportOutput(estimator.get_state_output_port(), "hand.state_estimated")
+    builder.ExportOutput(estimator.get_velocity_output_port(), "hand.velocity_estimated")
+    for port in ("force", "intensity", "in_contact", "contact_points_W", "patch"):
+        builder.ExportOutput(tactile.GetOutputPort(f"tactile.{port}"), f"tactile.{port}")
+    builder.ExportOutput(extractor.get_point_cloud_output_port(), "object.point_cloud")
+    for name, sensor in sensors.items():
+        builder.ExportOutput(sensor.color_image_output_port(), f"camera_{name}.rgb_image")
+        builder.ExportOutput(sensor.depth_image_32F_output_port(), f"camera_{name}.depth_image")
+    builder.ExportOutput(hand_cloud.GetOutputPort("hand.point_cloud"), "hand.point_cloud")
+    builder.ExportOutput(plant.get_contact_results_output_port(), "plant.contact_results")
+    builder.ExportOutput(plant.get_body_poses_output_port(), "plant.body_poses")
+    builder.ExportOutput(plant.get_state_output_port(), "plant.state")
+
+    if meshcat is not None:
+        from pydrake.visualization import AddDefaultVisualization
+
+        AddDefaultVisualization(builder, meshcat=meshcat)
+
+    station = GraspStation()
+    builder.BuildInto(station)
+    station.set_name("grasp_station")
+    station.scenario = scenario
+    station.plant = plant
+    station.scene_graph = scene_graph
+    station.hand = hand
+    station.object_model = model
+    station.object_body = plant.GetBodyByName(body_name(model.name))
+    station.desired_to_plant = desired
+    station.meshcat = meshcat
+    return station

@@ -1,0 +1,141 @@
+"""One grasp episode: set up the scene from a seed, run the staged grasp, judge success.
+
+Success (the paper's criterion, made exact):
+  - lifted: at the end of the hold the object's centre has risen at least `min_rise_fraction` (80%) of the
+    commanded lift height above where it rested;
+  - held without slipping: from the start to the end of the 1 s hold after lift-off, the object's pose in
+    the palm frame moves by less than `max_slip` (2 cm) and turns by less than `max_slip_angle` (15 deg).
+Both must hold. The failure reason names the first that does not.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.geometry import Meshcat, Rgba
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+
+from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
+from adadex_drake.hand.model import chart_centred_on
+from adadex_drake.hand.state import HandState, quat_geodesic_angle
+from adadex_drake.scenario import Scenario
+from adadex_drake.systems.grasp_sequencer import Mode
+
+
+@dataclass
+class SuccessCriteria:
+    min_rise_fraction: float = 0.8
+    max_slip: float = 0.02  # m
+    max_slip_angle: float = np.deg2rad(15.0)  # rad
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    reason: str  # "" on success
+    timeline: list  # [(stage, t_start)]
+    tactile_force: np.ndarray  # (6,) N at the pre-lift moment
+    tactile_intensity: np.ndarray  # (6,)
+    object_rise: float  # m
+    slip: float  # m, in the palm frame during the hold
+    sim_time: float  # s
+    wall_time: float  # s
+    target: HandState | None = None
+    extras: dict = field(default_factory=dict)
+
+
+# Park the hand far to the side of the table, outside the cameras' crop box and lines of sight, while the
+# cameras take the first point cloud.
+PARK_POSITION_W = np.array([0.0, 0.45, 0.45])
+
+
+def _X_PO(station, ctx) -> RigidTransform:
+    pc = station.plant_context(ctx)
+    return station.hand.palm_body.EvalPoseInWorld(pc).inverse() @ station.object_body.EvalPoseInWorld(pc)
+
+
+def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: str | None = None,
+                pipeline: GraspPipeline | None = None, criteria: SuccessCriteria | None = None,
+                max_sim_time: float = 20.0, log=print) -> EpisodeResult:
+    """Runs one grasp episode of `scenario` (seeded by `scenario.seed`) and returns its outcome."""
+    criteria = criteria or SuccessCriteria()
+    wall0 = time.perf_counter()
+    pipeline = pipeline or MakeGraspPipeline(scenario, meshcat)
+    station = pipeline.station
+    simulator = Simulator(pipeline.diagram)
+    ctx = simulator.get_mutable_context()
+    st_ctx = pipeline.station_context(ctx)
+    rng = np.random.default_rng(scenario.seed)
+    X_WO0 = station.place_object(st_ctx, rng)
+    pc = station.plant_context(st_ctx)
+    park = HandState(PARK_POSITION_W, [1, 0, 0, 0], np.zeros(22))
+    station.hand.set_hand_state(pc, park)
+    station.set_root_chart(st_ctx, chart_centred_on(park))
+
+    # The first look: the proposer sees the cloud with the hand parked out of view.
+    target_vec = pipeline.proposer.GetOutputPort("target_grasp").Eval(pipeline.proposer.GetMyContextFromRoot(ctx))
+    target = HandState.from_vector(target_vec) if np.all(np.isfinite(target_vec)) else None
+    if target is not None:
+        # Turn the parked hand to the grasp orientation and centre the root chart there (see hand.model).
+        station.hand.set_hand_state(pc, HandState(PARK_POSITION_W, target.q, np.zeros(22)))
+        station.set_root_chart(st_ctx, chart_centred_on(target))
+    if meshcat is not None:
+        _draw_cloud(meshcat, station, st_ctx)
+        if record:
+            meshcat.StartRecording(set_visualizations_while_recording=False)
+
+    seq_ctx = pipeline.sequencer.GetMyContextFromRoot(ctx)
+    status_port = pipeline.sequencer.get_status_output_port()
+    simulator.Initialize()
+    marks: dict[str, tuple[float, RigidTransform]] = {}
+    tactile = (np.zeros(6), np.zeros(6))
+    step = 0.05
+    while ctx.get_time() < max_sim_time:
+        simulator.AdvanceTo(ctx.get_time() + step)
+        status = status_port.Eval(seq_ctx)
+        mode = status.mode
+        if mode == Mode.PRE_LIFT and "pre_lift" not in marks or mode == Mode.LIFT and "pre_lift" not in marks:
+            marks["pre_lift"] = (ctx.get_time(), _X_PO(station, st_ctx))
+            tactile = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
+                       station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
+        if mode == Mode.HOLD and "hold" not in marks:
+            marks["hold"] = (ctx.get_time(), _X_PO(station, st_ctx))
+        if mode in (Mode.DONE, Mode.FAILED):
+            break
+    status = status_port.Eval(seq_ctx)
+    if meshcat is not None and record:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+        with open(record, "w") as f:
+            f.write(meshcat.StaticHtml())
+        log(f"wrote MeshCat replay {record}")
+
+    X_WO = station.object_pose(st_ctx)
+    rise = float(X_WO.translation()[2] - X_WO0.translation()[2])
+    slip, slip_angle = np.inf, np.inf
+    if "hold" in marks:
+        X0, X1 = marks["hold"][1], _X_PO(station, st_ctx)
+        slip = float(np.linalg.norm(X1.translation() - X0.translation()))
+        q0, q1 = X0.rotation().ToQuaternion(), X1.rotation().ToQuaternion()
+        slip_angle = quat_geodesic_angle(q0.wxyz(), q1.wxyz())
+    lift = scenario.sequencer.lift_height
+    if status.mode == Mode.FAILED:
+        reason = status.failure or (pipeline.proposer.last_error if hasattr(pipeline.proposer, "last_error") else "")
+    elif status.mode != Mode.DONE:
+        reason = f"timeout: still in {status.mode.name.lower()} at {ctx.get_time():.1f} s"
+    elif rise < criteria.min_rise_fraction * lift:
+        reason = f"object not lifted (rose {rise:.3f} m of {lift:.3f} m)"
+    elif slip > criteria.max_slip or slip_angle > criteria.max_slip_angle:
+        reason = f"object slipped in the hand during the hold ({slip * 100:.1f} cm, {np.rad2deg(slip_angle):.0f} deg)"
+    else:
+        reason = ""
+    return EpisodeResult(success=not reason, reason=reason, timeline=list(status.timeline),
+                         tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
+                         slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
+                         target=target)
+
+
+def _draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:
+    cloud = station.GetOutputPort("object.point_cloud").Eval(st_ctx)
+    meshcat.SetObject("/perception/object_cloud", cloud, point_size=0.004, rgba=Rgba(0.1, 0.6, 1.0, 1.0))

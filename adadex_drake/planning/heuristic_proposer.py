@@ -1,0 +1,126 @@
+"""A non-learned grasp proposer: a top-down thumb-opposition grasp across the object's narrow side.
+
+From the object point cloud alone (world frame):
+  1. the grasp axis `a` is the cloud's narrowest horizontal principal direction; its width w along `a`;
+  2. the palm faces down (-y_P = -z_W) with the fingers pointing along +a (z_P = a), so the index, middle
+     and ring pads press the far side and the opposed thumb the near side;
+  3. contact points are the cloud's extreme points along +-a at a grasp height 40% of the way down from
+     the top (the upper part of the object, where a top-down hand reaches without touching the table);
+  4. IK (Drake InverseKinematics on a kinematic hand) places the four pads on those points, the palm
+     orientation within 25 deg of the template and the joints near a thumb-opposition pre-shape.
+The result is the grasp state where the pads meet the surface; the sequencer adds the squeeze.
+
+Pre-shaping by size comes from the IK: wider objects open the fingers and thumb more.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RotationMatrix
+from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.solvers import SnoptSolver
+
+from adadex_drake.hand.spec import shadow_hand_spec
+from adadex_drake.hand.state import HandState
+from adadex_drake.planning.hand_kinematics import PadKinematics
+
+# Thumb-opposition pre-shape (rad) found by searching the thumb's range for the pose whose pad faces the
+# index/middle pads ~6 cm away: THJ5 0.78, THJ4 0.81, THJ2 -0.69.
+OPPOSITION_PRESHAPE = {"THJ5": 0.78, "THJ4": 0.81, "THJ2": -0.69, "THJ1": 0.0,
+                       "FFJ3": 0.6, "FFJ2": 0.5, "FFJ1": 0.3, "MFJ3": 0.6, "MFJ2": 0.5, "MFJ1": 0.3,
+                       "RFJ3": 0.6, "RFJ2": 0.5, "RFJ1": 0.3, "LFJ3": 0.8, "LFJ2": 0.8, "LFJ1": 0.5}
+
+
+@dataclass
+class HeuristicConfig:
+    grasp_height_fraction: float = 0.4  # grasp height below the top, as a fraction of the object height
+    min_table_clearance: float = 0.02  # m, grasp points stay at least this far above the table
+    pad_tolerance: float = 0.004  # m, IK box tolerance on each pad position
+    orientation_tolerance: float = np.deg2rad(25.0)
+    finger_spacing: float = 0.02  # m, spacing of the finger contacts along x_P (the knuckles are 22 mm apart)
+
+
+class GraspProposalError(RuntimeError):
+    pass
+
+
+class HeuristicGraspProposer:
+    """Proposes a grasp HandState (world frame) from an object point cloud."""
+
+    def __init__(self, *, table_top_z: float, config: HeuristicConfig | None = None):
+        self.config = config or HeuristicConfig()
+        self.table_top_z = table_top_z
+        self.kin = PadKinematics(shadow_hand_spec())
+        names = self.kin.spec.joint_names()
+        self.j_nominal = np.zeros(22)
+        for n, v in OPPOSITION_PRESHAPE.items():
+            self.j_nominal[names.index(n)] = v
+
+    def propose(self, points_W: np.ndarray) -> HandState:
+        pts = np.asarray(points_W, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 16:
+            raise GraspProposalError(f"need at least 16 object points, got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise GraspProposalError("object point cloud has non-finite points")
+        cfg = self.config
+        c = pts.mean(axis=0)
+        xy = pts[:, :2] - c[:2]
+        evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))
+        a = np.array([*evecs[:, 0], 0.0])  # narrowest horizontal direction
+        # Point the fingers away from the cameras' side (+x world) when ambiguous, for a consistent choice.
+        if a[0] < 0:
+            a = -a
+        top, bottom = pts[:, 2].max(), pts[:, 2].min()
+        z_g = max(top - cfg.grasp_height_fraction * (top - bottom), self.table_top_z + cfg.min_table_clearance)
+        x_axis = np.cross([0.0, 0.0, 1.0], a)  # x_P = y_P x z_P with y_P = +z_W, z_P = a
+        slab = pts[np.abs(pts[:, 2] - z_g) < 0.01]
+        if len(slab) < 8:
+            slab = pts
+        proj = (slab - c) @ a
+        lateral = (slab - c) @ x_axis
+        far = self._extreme(slab, proj, lateral, +1)
+        near = self._extreme(slab, proj, lateral, -1)
+        R_WP = RotationMatrix(np.column_stack([x_axis, [0.0, 0.0, 1.0], a]))
+        return self._solve(R_WP, far, near, x_axis, z_g, c)
+
+    @staticmethod
+    def _extreme(slab, proj, lateral, sign):
+        central = np.abs(lateral) < 0.015
+        sel = slab[central] if central.sum() >= 3 else slab
+        p = proj[central] if central.sum() >= 3 else proj
+        return sel[np.argmax(sign * p)]
+
+    def _solve(self, R_WP: RotationMatrix, far, near, x_axis, z_g, c) -> HandState:
+        cfg = self.config
+        kin = self.kin
+        # Initial palm guess: above the grasp points, thumb-side knuckles over the near side.
+        p0 = np.array([*(0.5 * (far + near))[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * R_WP.matrix()[:, 2]
+        s0 = HandState.from_pose(_pose(R_WP, p0), self.j_nominal)
+        kin.set_state(s0)
+        ik = InverseKinematics(kin.plant, kin.context, with_joint_limits=True)
+        prog = ik.get_mutable_prog()
+        world = kin.plant.world_frame()
+        targets = {1: far + cfg.finger_spacing * x_axis, 2: far, 3: far - cfg.finger_spacing * x_axis, 5: near}
+        tol = np.full(3, cfg.pad_tolerance)
+        for pad, p in targets.items():
+            ik.AddPositionConstraint(kin.hand.pad_frame(pad), np.zeros(3), world, p - tol, p + tol)
+        ik.AddOrientationConstraint(world, R_WP, kin.hand.palm_body.body_frame(), RotationMatrix(),
+                                    cfg.orientation_tolerance)
+        q0 = kin.plant.GetPositions(kin.context)
+        w = np.full(len(q0), 1.0)
+        w[kin.hand.root_q_indices()] = 0.0
+        prog.AddQuadraticErrorCost(np.diag(w), q0, ik.q())
+        result = SnoptSolver().Solve(prog, q0)
+        q = result.GetSolution(ik.q())
+        ok = result.is_success() or all(c.evaluator().CheckSatisfied(result.GetSolution(c.variables()), 1e-3)
+                                         for c in prog.GetAllConstraints())
+        if not ok:
+            raise GraspProposalError(f"no thumb-opposition grasp reaches width {np.linalg.norm(far - near):.3f} m")
+        kin.plant.SetPositions(kin.context, q)
+        return kin.hand.get_hand_state(kin.context).clamped(kin.spec)
+
+
+def _pose(R, p):
+    from pydrake.math import RigidTransform
+
+    return RigidTransform(R, p)

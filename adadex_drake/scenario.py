@@ -1,0 +1,116 @@
+"""The scenario: everything that defines a grasp station, as dataclasses loaded from YAML.
+
+Load with `load_scenario(filename=...)` or `load_scenario(data="...")`; the shipped default is
+`assets/scenarios/default.yaml`. Values not given keep the defaults below. `yaml_load_typed` assigns
+fields after construction (it skips `__post_init__`), so `load_scenario` validates explicitly.
+
+Frames: the world W has z up and its origin on the table top's centre (so `table.top_z` is normally 0).
+"""
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.sensors import CameraConfig
+
+from adadex_drake.perception_config import PointCloudConfig
+from adadex_drake.systems.grasp_sequencer import SequencerConfig
+from adadex_drake.tactile_config import TactileConfig
+
+CONTACT_MODELS = {
+    # Our names -> Drake's contact_model strings.
+    "hydroelastic": "hydroelastic_with_fallback",
+    "point": "point",
+}
+
+
+def _default_plant_config() -> MultibodyPlantConfig:
+    # 5 ms: the largest step at which the compliant fingertips' hydroelastic contact stays smooth under SAP
+    # (lagged); halving it doubled run time with no change in grasp outcome in our trials. Polygon contact
+    # surfaces are Drake's default and the cheapest.
+    return MultibodyPlantConfig(time_step=0.005, discrete_contact_approximation="lagged",
+                                contact_model="hydroelastic_with_fallback")
+
+
+@dataclass
+class TableConfig:
+    size: list[float] = field(default_factory=lambda: [0.8, 0.8, 0.05])  # m (x, y, thickness)
+    top_z: float = 0.0  # world z of the table top
+    # Laminate/wood against plastic: mu ~ 0.5. Lower than the hand's skin so objects slide out of a weak
+    # grasp rather than sticking to the table.
+    friction: float = 0.5
+
+
+@dataclass
+class PlacementConfig:
+    """Where the object is put on the table (world frame); randomized from the trial seed."""
+
+    center_xy: list[float] = field(default_factory=lambda: [0.0, 0.0])  # m
+    xy_jitter: float = 0.03  # m, uniform in a disc of this radius
+    yaw_range: float = 3.14159  # rad, uniform yaw in [-yaw_range, yaw_range]
+
+
+@dataclass
+class Scenario:
+    """A grasp station scenario.
+
+    object: a registry name (see `python -m adadex_drake.simulate --list-objects`) or a mesh file path.
+    contact: "hydroelastic" (compliant fingertips, rigid objects; hydroelastic_with_fallback) or "point".
+    object_collision: "auto" (mesh under hydroelastic, convex decomposition under point contact for
+      non-convex objects), "mesh", "convex_hull" or "convex_decomposition".
+    """
+
+    object: str = "box_00"
+    object_scale: float = 1.0
+    object_mass: float = 0.0  # kg; 0 = from the category's density
+    object_collision: str = "auto"
+    contact: str = "hydroelastic"
+    seed: int = 0
+    plant: MultibodyPlantConfig = field(default_factory=_default_plant_config)
+    table: TableConfig = field(default_factory=TableConfig)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
+    cameras: list[CameraConfig] = field(default_factory=list)  #; empty = default_cameras()
+    point_cloud: PointCloudConfig = field(default_factory=PointCloudConfig)
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    sequencer: SequencerConfig = field(default_factory=SequencerConfig)
+
+    def validate(self) -> "Scenario":
+        if self.contact not in CONTACT_MODELS:
+            raise ValueError(f"scenario.contact must be one of {sorted(CONTACT_MODELS)}, got {self.contact!r}")
+        if self.object_collision not in ("auto", "mesh", "convex_hull", "convex_decomposition"):
+            raise ValueError(f"scenario.object_collision {self.object_collision!r} is not a collision mode")
+        if self.object_scale <= 0:
+            raise ValueError("scenario.object_scale must be > 0")
+        if self.plant.time_step <= 0:
+            raise ValueError("the station needs a discrete plant: plant.time_step must be > 0")
+        if self.plant.discrete_contact_approximation not in ("sap", "similar", "lagged"):
+            raise ValueError("implicit PD needs a SAP-family solver: plant.discrete_contact_approximation must "
+                             "be sap, similar or lagged")
+        self.plant.contact_model = CONTACT_MODELS[self.contact]
+        for name in ("point_cloud", "tactile"):
+            sub = getattr(self, name)
+            if hasattr(sub, "validate"):
+                sub.validate()
+        self.sequencer.__post_init__()
+        return self
+
+
+
+def default_scenario_path() -> Path:
+    return Path(str(resources.files("adadex_drake") / "assets" / "scenarios" / "default.yaml"))
+
+
+def load_scenario(*, filename: str | Path | None = None, data: str | None = None) -> Scenario:
+    """Reads a Scenario from a YAML file or string (defaults fill what is missing) and validates it."""
+    if filename is None and data is None:
+        filename = default_scenario_path()
+    if filename is not None:
+        path = Path(filename)
+        if not path.exists():
+            raise FileNotFoundError(f"scenario file {path} does not exist")
+        scenario = yaml_load_typed(schema=Scenario, filename=str(path), defaults=Scenario())
+    else:
+        scenario = yaml_load_typed(schema=Scenario, data=data, defaults=Scenario())
+    return scenario.validate()

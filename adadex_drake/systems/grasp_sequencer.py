@@ -1,0 +1,291 @@
+"""The staged grasp executor: reach -> approach -> close -> settle -> [pre-lift] -> lift -> hold.
+
+The sequencer turns one grasp target into PD targets for the station's `hand.desired_state`. It plans the
+reach on its first update from the object point cloud (see `adadex_drake.planning.reach_planner`), then
+plays a queue of timed segments, each interpolating the commanded hand state (smoothstep in time, slerp in
+orientation) from where the previous segment ended. At the pre-lift moment it waits for a decision:
+
+  decision (30) = [code, s_new (29)]; code 0: wait, 1: lift, 2: re-grasp at s_new.
+
+If the decision port is not connected it lifts at once (open loop). A re-grasp opens the fingers, retreats
+along the palm normal, moves to the new target's IK-checked pre-grasp and approaches again, so the hand
+never sweeps through the object.
+"""
+
+
+import copy
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.perception import PointCloud
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
+from adadex_drake.hand.state import STATE_DIM, HandState
+from adadex_drake.planning.hand_kinematics import PadKinematics
+from adadex_drake.planning.interpolation import interpolate, smoothstep
+from adadex_drake.planning.reach_planner import PlanningError, ReachConfig, ReachPlanner
+
+
+class Mode(enum.IntEnum):
+    IDLE = 0
+    REACH = 1
+    APPROACH = 2
+    CLOSE = 3
+    SETTLE = 4
+    PRE_LIFT = 5
+    RELEASE = 6  # opening for a re-grasp
+    RETREAT = 7
+    LIFT = 8
+    HOLD = 9
+    DONE = 10
+    FAILED = 11
+
+
+class Decision(enum.IntEnum):
+    WAIT = 0
+    LIFT = 1
+    REGRASP = 2
+
+
+@dataclass
+class SequencerConfig:
+    """Stage timing (s), speeds (m/s) and grasp parameters (m, rad)."""
+
+    period: float = 0.01  # update and command rate: 100 Hz
+    reach_speed: float = 0.4  # palm speed towards the pre-grasp
+    min_reach_time: float = 0.4
+    approach_time: float = 0.6
+    close_time: float = 0.5
+    settle_time: float = 0.3
+    release_time: float = 0.3
+    lift_time: float = 1.0
+    hold_time: float = 1.0
+    lift_height: float = 0.2  # paper / UniDexGrasp goal: 0.2 m above the start
+    # The closing target pushes every finger pad this far along its outward normal, past the surface the
+    # grasp target touches, so the PD presses: ~2 cm is ~0.3 rad at the finger joints, i.e. ~1 Nm with
+    # kp 3-4 Nm/rad, ~10 N at a fingertip, bounded by the effort limits.
+    squeeze_depth: float = 0.02
+    reach: ReachConfig = field(default_factory=ReachConfig)
+
+    def __post_init__(self):
+        for name in ("period", "approach_time", "close_time", "lift_time", "hold_time"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"SequencerConfig.{name} must be > 0")
+        if self.lift_height < 0:
+            raise ValueError("SequencerConfig.lift_height must be >= 0")
+
+
+@dataclass
+class _Segment:
+    mode: Mode
+    duration: float
+    end: HandState | None  # None: hold the start state
+
+
+@dataclass
+class SequencerStatus:
+    """What the sequencer did: the stage timeline [(mode name, t_start)] and a failure reason."""
+
+    mode: Mode = Mode.IDLE
+    timeline: list = field(default_factory=list)
+    failure: str = ""
+    target: HandState | None = None
+    pregrasp: HandState | None = None
+    closed: HandState | None = None
+    regrasps: int = 0
+
+
+@dataclass
+class _Memory:
+    status: SequencerStatus = field(default_factory=SequencerStatus)
+    queue: list = field(default_factory=list)
+    segment: _Segment | None = None
+    segment_start_time: float = 0.0
+    segment_start_state: HandState | None = None
+
+
+class GraspSequencer(LeafSystem):
+    """Executes a grasp in stages and reports the pre-lift moment.
+
+    Input ports:
+      target_grasp: s_g (29), world frame: the palm pose and the joints where the fingers meet the object.
+      hand.state_estimated: s (29), the measured hand state.
+      object.point_cloud: PointCloud (world frame), used to plan the reach against the perceived object.
+      decision: (30) [code, s_new]; optional (unconnected = lift right after settling).
+    Output ports:
+      hand.desired_state: s_d (29), the PD target; zero-order held at `period`.
+      sequencer.mode: (1) the Mode as a float.
+      sequencer.status: SequencerStatus (timeline, failure reason, planned states).
+    """
+
+    def __init__(self, *, table_top_z: float, config: SequencerConfig | None = None, spec: HandSpec | None = None):
+        super().__init__()
+        self.config = config or SequencerConfig()
+        self.spec = spec or shadow_hand_spec()
+        self._table_top_z = table_top_z
+        self._kinematics = PadKinematics(self.spec)  # for the squeeze (closing) targets
+        self._planner = None
+        self._target = self.DeclareVectorInputPort("target_grasp", STATE_DIM)
+        self._measured = self.DeclareVectorInputPort("hand.state_estimated", STATE_DIM)
+        self._cloud = self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
+        self._decision = self.DeclareVectorInputPort("decision", 1 + STATE_DIM)
+        self._desired_index = self.DeclareDiscreteState(STATE_DIM)
+        self._memory_index = self.DeclareAbstractState(AbstractValue.Make(_Memory()))
+        self._desired_out = self.DeclareStateOutputPort("hand.desired_state", self._desired_index)
+        self._mode_out = self.DeclareVectorOutputPort("sequencer.mode", 1, self._calc_mode)
+        self._status_out = self.DeclareAbstractOutputPort(
+            "sequencer.status", lambda: AbstractValue.Make(SequencerStatus()), self._calc_status)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.config.period, 0.0, self._update)
+
+    # ---- port getters -------------------------------------------------------------------------------
+    def get_target_input_port(self):
+        return self._target
+
+    def get_measured_state_input_port(self):
+        return self._measured
+
+    def get_point_cloud_input_port(self):
+        return self._cloud
+
+    def get_decision_input_port(self):
+        return self._decision
+
+    def get_desired_state_output_port(self):
+        return self._desired_out
+
+    def get_mode_output_port(self):
+        return self._mode_out
+
+    def get_status_output_port(self):
+        return self._status_out
+
+    # ---- outputs ------------------------------------------------------------------------------------
+    def _memory(self, context) -> _Memory:
+        return context.get_abstract_state(self._memory_index).get_value()
+
+    def _calc_mode(self, context, output):
+        output.SetAtIndex(0, float(self._memory(context).status.mode))
+
+    def _calc_status(self, context, output):
+        output.set_value(copy.deepcopy(self._memory(context).status))
+
+    # ---- updates ------------------------------------------------------------------------------------
+    def _initialize(self, context, state):
+        s = self._measured.Eval(context)
+        state.get_mutable_discrete_state(self._desired_index).SetFromVector(s)
+        state.get_mutable_abstract_state(self._memory_index).set_value(_Memory())
+
+    def _enter(self, memory: _Memory, mode: Mode, t: float):
+        memory.status.mode = mode
+        memory.status.timeline.append((mode.name.lower(), round(t, 4)))
+
+    def _fail(self, memory: _Memory, t: float, reason: str):
+        memory.queue = []
+        memory.segment = None
+        memory.status.failure = reason
+        self._enter(memory, Mode.FAILED, t)
+
+    def _start_queue(self, memory: _Memory, t: float, start: HandState, segments: list[_Segment]):
+        memory.queue = list(segments)
+        memory.segment = None
+        memory.segment_start_state = start
+        self._next_segment(memory, t)
+
+    def _next_segment(self, memory: _Memory, t: float):
+        if memory.segment is not None and memory.segment.end is not None:
+            memory.segment_start_state = memory.segment.end
+        memory.segment = memory.queue.pop(0) if memory.queue else None
+        memory.segment_start_time = t
+        if memory.segment is not None:
+            self._enter(memory, memory.segment.mode, t)
+
+    def _grasp_segments(self, planner: ReachPlanner, start: HandState, target: HandState,
+                        memory: _Memory) -> list[_Segment]:
+        cfg = self.config
+        plan = planner.plan(target)
+        closed = self._kinematics.squeeze_target(target, cfg.squeeze_depth)
+        memory.status.target, memory.status.pregrasp, memory.status.closed = target, plan.pregrasp, closed
+        reach_time = max(cfg.min_reach_time, float(np.linalg.norm(plan.pregrasp.p - start.p)) / cfg.reach_speed)
+        return [
+            _Segment(Mode.REACH, reach_time, plan.pregrasp),
+            _Segment(Mode.APPROACH, cfg.approach_time, plan.grasp_open),
+            _Segment(Mode.CLOSE, cfg.close_time, closed),
+            _Segment(Mode.SETTLE, cfg.settle_time, None),
+        ]
+
+    def _update(self, context, state):
+        t = context.get_time()
+        memory: _Memory = copy.deepcopy(self._memory(context))
+        desired = HandState.from_vector(context.get_discrete_state(self._desired_index).get_value())
+        cfg = self.config
+        mode = memory.status.mode
+
+        if mode == Mode.IDLE:
+            start = HandState.from_vector(self._measured.Eval(context))
+            try:
+                target_vector = self._target.Eval(context)
+                if not np.all(np.isfinite(target_vector)):
+                    raise ValueError("no grasp target (the proposer found none)")
+                target = HandState.from_vector(target_vector).clamped(self.spec)
+                xyz = self._cloud.Eval(context).xyzs().T
+                if len(xyz) < 4 or not np.all(np.isfinite(xyz)):
+                    raise ValueError(f"object point cloud has {len(xyz)} usable points")
+                self._planner = ReachPlanner(xyz, self._table_top_z, config=cfg.reach, spec=self.spec)
+                self._start_queue(memory, t, start, self._grasp_segments(self._planner, start, target, memory))
+            except (PlanningError, ValueError) as e:
+                self._fail(memory, t, f"planning: {e}")
+        elif memory.segment is not None:
+            seg = memory.segment
+            u = (t - memory.segment_start_time) / seg.duration
+            if seg.end is not None:
+                desired = interpolate(memory.segment_start_state, seg.end, smoothstep(u))
+            if u >= 1.0 - 1e-9:
+                self._next_segment(memory, t)
+                if memory.segment is None:
+                    self._segments_done(memory, t, desired)
+        elif mode == Mode.PRE_LIFT:
+            self._decide(context, memory, t, desired)
+
+        state.get_mutable_discrete_state(self._desired_index).SetFromVector(desired.to_vector())
+        state.get_mutable_abstract_state(self._memory_index).set_value(memory)
+
+    def _segments_done(self, memory: _Memory, t: float, desired: HandState):
+        last = memory.status.timeline[-1][0] if memory.status.timeline else ""
+        if last == Mode.SETTLE.name.lower():
+            self._enter(memory, Mode.PRE_LIFT, t)
+        elif last == Mode.HOLD.name.lower():
+            self._enter(memory, Mode.DONE, t)
+
+    def _decide(self, context, memory: _Memory, t: float, desired: HandState):
+        cfg = self.config
+        if self._decision.HasValue(context):
+            d = self._decision.Eval(context)
+            code = int(round(d[0]))
+        else:
+            d, code = None, Decision.LIFT
+        if code == Decision.WAIT:
+            return
+        if code == Decision.LIFT:
+            lifted = HandState(desired.p + np.array([0.0, 0.0, cfg.lift_height]), desired.q, desired.j)
+            self._start_queue(memory, t, desired, [_Segment(Mode.LIFT, cfg.lift_time, lifted),
+                                                   _Segment(Mode.HOLD, cfg.hold_time, None)])
+            return
+        if code == Decision.REGRASP:
+            try:
+                target = HandState.from_vector(d[1:]).clamped(self.spec)
+                released = self._kinematics.squeeze_target(desired, -cfg.reach.open_distance)
+                away_W = desired.X_AP().rotation().matrix()[:, 1]
+                retreated = HandState(desired.p + cfg.reach.backoff * away_W, desired.q, released.j)
+                segments = [_Segment(Mode.RELEASE, cfg.release_time, released),
+                            _Segment(Mode.RETREAT, cfg.approach_time, retreated)]
+                segments += self._grasp_segments(self._planner, retreated, target, memory)
+                memory.status.regrasps += 1
+                self._start_queue(memory, t, desired, segments)
+            except (PlanningError, ValueError) as e:
+                self._fail(memory, t, f"re-grasp planning: {e}")
+            return
+        self._fail(memory, t, f"unknown decision code {code}")

@@ -1,0 +1,433 @@
+"""Tests of the object library: procedural categories, mesh import, the registry, Drake export."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import ConvexHull
+from pydrake.geometry import (
+    AddCompliantHydroelasticPropertiesForHalfSpace,
+    AddContactMaterial,
+    Convex,
+    HalfSpace,
+    Mesh,
+    ProximityProperties,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import (
+    AddMultibodyPlant,
+    CoulombFriction,
+    MultibodyPlantConfig,
+)
+from pydrake.systems.framework import DiagramBuilder
+
+from adadex_drake.objects import (
+    CATEGORIES,
+    DEFAULT_OBJECT,
+    HELDOUT_CATEGORIES,
+    MASS_RANGE,
+    SPLITS,
+    TRAIN_CATEGORIES,
+    MeshImportError,
+    MissingDependencyError,
+    ObjectModel,
+    UnknownObjectError,
+    body_name,
+    cache_dir,
+    get_object,
+    list_objects,
+    load_user_mesh,
+    make_object,
+    resolve_object,
+)
+from adadex_drake.objects.drake_export import decimate_watertight
+from adadex_drake.objects.registry import stable_seed
+
+SEEDS = (0, 1, 2, 3, 11)
+
+
+# --------------------------------------------------------------------------------------------------
+# Procedural categories
+# --------------------------------------------------------------------------------------------------
+def _support_contains_com(model: ObjectModel, tol: float = 1e-6) -> bool:
+    """True if the COM's ground projection lies in the hull of the vertices on the bottom plane."""
+    vertices = np.asarray(model.mesh.vertices)
+    on_floor = vertices[vertices[:, 2] < model.bottom_z + tol][:, :2]
+    if len(on_floor) < 3:
+        return False
+    hull = ConvexHull(on_floor)
+    # Facet inequalities n.x + d <= 0 hold inside; evaluate them at the origin (the COM's projection).
+    return bool(np.all(hull.equations[:, -1] <= 1e-9))
+
+
+@pytest.mark.parametrize("category", sorted(CATEGORIES))
+def test_category_builds_valid_graspable_solid(category: str) -> None:
+    lo, hi = MASS_RANGE
+    for seed in SEEDS:
+        model = make_object(category, seed)
+        mesh = model.mesh
+        where = f"{category} seed {seed}"
+        assert mesh.is_watertight and mesh.is_winding_consistent, where
+        assert mesh.volume > 0, where
+        assert lo <= model.mass <= hi, f"{where}: mass {model.mass} kg"
+        assert 0.04 <= model.max_dimension <= 0.25, f"{where}: extents {model.extents} m"
+        assert np.min(model.extents) >= 0.015, f"{where}: extents {model.extents} m"
+        assert np.linalg.norm(mesh.center_mass) < 1e-9, where
+        assert model.bottom_z < 0, where
+        assert len(mesh.faces) <= 4000, where
+        assert np.all(np.linalg.eigvalsh(model.inertia) > 0), where
+        assert model.split == "user" and model.category == category and model.seed == seed
+        assert model.name == f"{category}_s{seed}"
+        # Canonical resting pose: the COM lies above the support polygon, so the object stays put.
+        assert _support_contains_com(model), f"{where}: COM not above the support polygon"
+
+
+@pytest.mark.parametrize("category", sorted(CATEGORIES))
+def test_same_seed_gives_identical_mesh(category: str) -> None:
+    a, b, c = make_object(category, 5), make_object(category, 5), make_object(category, 6)
+    assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
+    assert np.array_equal(a.mesh.faces, b.mesh.faces)
+    assert a.mass == b.mass and np.array_equal(a.inertia, b.inertia)
+    assert not (a.mesh.vertices.shape == c.mesh.vertices.shape and np.allclose(a.mesh.vertices, c.mesh.vertices))
+
+
+def test_box_inertia_matches_closed_form() -> None:
+    dx, dy, dz = 0.06, 0.05, 0.10
+    model = make_object("box", 0, size=(dx, dy, dz))
+    m = model.mass
+    assert m == pytest.approx(400.0 * dx * dy * dz)
+    expected = m / 12.0 * np.diag([dy**2 + dz**2, dx**2 + dz**2, dx**2 + dy**2])
+    np.testing.assert_allclose(model.inertia, expected, rtol=1e-9, atol=1e-15)
+    assert model.bottom_z == pytest.approx(-dz / 2)
+
+
+def test_mass_is_clamped_by_rescaling_density() -> None:
+    big = make_object("box", 0, size=(0.2, 0.2, 0.2))  # 3.2 kg at 400 kg/m^3
+    small = make_object("box", 0, size=(0.02, 0.02, 0.02))  # 3.2 g
+    assert big.mass == pytest.approx(MASS_RANGE[1]) and big.density == pytest.approx(0.6 / 0.008)
+    assert small.mass == pytest.approx(MASS_RANGE[0])
+    # Inertia follows the clamped density.
+    np.testing.assert_allclose(big.inertia, np.eye(3) * big.mass * (0.04 + 0.04) / 12.0, rtol=1e-9)
+
+
+def test_unknown_category_and_bad_model_fields_are_rejected() -> None:
+    with pytest.raises(KeyError, match="unknown object category 'teapot'"):
+        make_object("teapot", 0)
+    good = make_object("box", 0)
+    with pytest.raises(ValueError, match="split"):
+        ObjectModel(good.name, "box", "train", good.mesh, good.mass, good.inertia, good.rgb)
+    with pytest.raises(ValueError, match="file-name safe"):
+        ObjectModel("a b", "box", "user", good.mesh, good.mass, good.inertia, good.rgb)
+    shifted = good.mesh.copy()
+    shifted.apply_translation([0.0, 0.0, 0.05])
+    with pytest.raises(ValueError, match="centre of mass"):
+        ObjectModel(good.name, "box", "user", shifted, good.mass, good.inertia, good.rgb)
+    with pytest.raises(ValueError, match="not physical"):
+        ObjectModel(good.name, "box", "user", good.mesh, good.mass, np.diag([1e-4, 1e-4, 1e-3]), good.rgb)
+    with pytest.raises(ValueError, match="mass"):
+        ObjectModel(good.name, "box", "user", good.mesh, -1.0, good.inertia, good.rgb)
+
+
+def test_scaled_model_keeps_density() -> None:
+    model = get_object("cylinder_00")
+    double = model.scaled(2.0)
+    assert double.mass == pytest.approx(8 * model.mass)
+    np.testing.assert_allclose(double.inertia, 32 * model.inertia, rtol=1e-12)
+    np.testing.assert_allclose(double.extents, 2 * model.extents, rtol=1e-12)
+    assert model.scaled(1.0) is model
+
+
+# --------------------------------------------------------------------------------------------------
+# Registry
+# --------------------------------------------------------------------------------------------------
+def test_registry_splits_follow_the_protocol() -> None:
+    assert SPLITS == ("seen", "unseen_objects", "unseen_categories")
+    sizes = {split: len(list_objects(split)) for split in SPLITS}
+    assert sizes == {"seen": 20, "unseen_objects": 15, "unseen_categories": 15}
+    entries = list_objects()
+    assert len(entries) == 50
+    assert len({e.name for e in entries}) == 50, "names must be unique across splits"
+    assert len({(e.category, e.seed) for e in entries}) == 50, "no object may appear twice"
+    for split in ("seen", "unseen_objects"):
+        assert {e.category for e in list_objects(split)} == set(TRAIN_CATEGORIES)
+    assert {e.category for e in list_objects("unseen_categories")} == set(HELDOUT_CATEGORIES)
+    assert not set(TRAIN_CATEGORIES) & set(HELDOUT_CATEGORIES)
+    assert set(TRAIN_CATEGORIES) | set(HELDOUT_CATEGORIES) == set(CATEGORIES)
+    for e in entries:
+        assert e.name.startswith(e.category + "_") and e.name[-2:].isdigit()
+    with pytest.raises(ValueError, match="unknown split"):
+        list_objects("train")
+
+
+def test_registry_seeds_are_stable() -> None:
+    # Regression values: changing them silently changes every split.
+    assert stable_seed("seen", "box_00") == 3751953909
+    entry = {e.name: e for e in list_objects()}["mug_01"]
+    assert entry.seed == stable_seed("seen", "mug_01")
+    assert entry.split == "seen"
+
+
+def test_default_and_pinned_objects_are_easy_to_grasp() -> None:
+    assert DEFAULT_OBJECT in {e.name for e in list_objects("seen")}
+    box = get_object(DEFAULT_OBJECT)
+    assert box.category == "box" and box.split == "seen"
+    assert 0.05 <= box.extents[0] <= 0.07 and 0.05 <= box.extents[1] <= 0.07
+    assert 0.08 <= box.extents[2] <= 0.12
+    can = get_object("cylinder_00")
+    assert 0.06 <= can.extents[0] <= 0.07 and can.extents[0] == pytest.approx(can.extents[1])
+
+
+def test_get_object_builds_named_models_and_reports_unknown_names() -> None:
+    model = get_object("tool_02")
+    assert model.name == "tool_02" and model.split == "unseen_categories" and model.category == "tool"
+    with pytest.raises(UnknownObjectError) as info:
+        get_object("box_0")
+    assert isinstance(info.value, KeyError)
+    assert "box_00" in str(info.value) and "did you mean" in str(info.value)
+
+
+def test_resolve_object_takes_names_and_paths(tmp_path: Path) -> None:
+    assert resolve_object("bowl_01").name == "bowl_01"
+    assert resolve_object("box_00", scale=0.5).max_dimension == pytest.approx(0.05)
+    path = tmp_path / "my cube.obj"
+    trimesh.creation.box(extents=(0.05, 0.05, 0.05)).export(path)
+    model = resolve_object(str(path))
+    assert model.name == "my_cube" and model.split == "user"
+    with pytest.raises(UnknownObjectError, match="mesh file path"):
+        resolve_object("no_such_object")
+    with pytest.raises(MeshImportError, match="file not found"):
+        resolve_object(str(tmp_path / "missing.stl"))
+
+
+def test_cache_dir_honours_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("ADADEX_CACHE", str(tmp_path / "cache"))
+    assert cache_dir() == tmp_path / "cache"
+    monkeypatch.delenv("ADADEX_CACHE")
+    assert cache_dir() == Path.home() / ".cache" / "adadex_drake"
+
+
+# --------------------------------------------------------------------------------------------------
+# Mesh import
+# --------------------------------------------------------------------------------------------------
+_CUBE_V = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+# Outward-wound triangles, two per side, in side order: bottom, top, front(y=0), right(x=1), back, left.
+_CUBE_F = [
+    (1, 3, 2), (1, 4, 3), (5, 6, 7), (5, 7, 8), (1, 2, 6), (1, 6, 5),
+    (2, 3, 7), (2, 7, 6), (3, 4, 8), (3, 8, 7), (4, 1, 5), (4, 5, 8),
+]  # fmt: skip
+
+
+def _write_obj(path: Path, vertices, faces, size: float = 1.0) -> Path:
+    lines = [f"v {x * size} {y * size} {z * size}" for x, y, z in vertices]
+    lines += [f"f {a} {b} {c}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_import_accepts_and_recentres_a_cube_in_millimetres(tmp_path: Path) -> None:
+    path = _write_obj(tmp_path / "cube.obj", _CUBE_V, _CUBE_F, size=40.0)  # 40 mm cube at a corner
+    model = load_user_mesh(path, scale=0.001)
+    np.testing.assert_allclose(model.extents, [0.04] * 3, atol=1e-12)
+    assert np.linalg.norm(model.mesh.center_mass) < 1e-12
+    assert model.mass == pytest.approx(500.0 * 0.04**3)
+    heavy = load_user_mesh(path, scale=0.001, mass=0.2, name="heavy")
+    assert heavy.mass == pytest.approx(0.2) and heavy.density == pytest.approx(0.2 / 0.04**3)
+    assert heavy.name == "heavy" and heavy.category == "user" and heavy.split == "user"
+
+
+@pytest.mark.parametrize("extension", ["stl", "ply"])
+def test_import_reads_stl_and_ply(tmp_path: Path, extension: str) -> None:
+    path = tmp_path / f"can.{extension}"
+    trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32).export(path)
+    model = load_user_mesh(path)
+    assert model.extents[2] == pytest.approx(0.1)
+    assert model.mesh.is_watertight
+
+
+def test_import_repairs_small_holes_and_inverted_winding(tmp_path: Path) -> None:
+    one_triangle_missing = _write_obj(tmp_path / "hole3.obj", _CUBE_V, _CUBE_F[1:], size=0.05)
+    one_side_missing = _write_obj(tmp_path / "hole4.obj", _CUBE_V, _CUBE_F[2:], size=0.05)
+    opposite_sides_missing = _write_obj(tmp_path / "holes44.obj", _CUBE_V, _CUBE_F[4:], size=0.05)
+    inverted = _write_obj(tmp_path / "inverted.obj", _CUBE_V, [f[::-1] for f in _CUBE_F], size=0.05)
+    for path in (one_triangle_missing, one_side_missing, opposite_sides_missing, inverted):
+        model = load_user_mesh(path)
+        assert model.volume == pytest.approx(0.05**3), path.name
+
+
+def test_import_concatenates_a_multi_mesh_scene(tmp_path: Path) -> None:
+    second = [(x + 2, y, z) for x, y, z in _CUBE_V]
+    text = ["o first"] + [f"v {x * 0.02} {y * 0.02} {z * 0.02}" for x, y, z in _CUBE_V]
+    text += [f"f {a} {b} {c}" for a, b, c in _CUBE_F]
+    text += ["o second"] + [f"v {x * 0.02} {y * 0.02} {z * 0.02}" for x, y, z in second]
+    text += [f"f {a + 8} {b + 8} {c + 8}" for a, b, c in _CUBE_F]
+    path = tmp_path / "pair.obj"
+    path.write_text("\n".join(text) + "\n")
+    model = load_user_mesh(path)
+    assert model.volume == pytest.approx(2 * 0.02**3)
+    assert model.extents[0] == pytest.approx(0.06)
+
+
+def test_import_rejects_bad_files_with_clear_messages(tmp_path: Path) -> None:
+    def rejects(path: Path, pattern: str, **kwargs) -> None:
+        with pytest.raises(MeshImportError, match=pattern) as info:
+            load_user_mesh(path, **kwargs)
+        assert path.name in str(info.value), "the message must name the file"
+        assert isinstance(info.value, ValueError)
+
+    rejects(tmp_path / "missing.obj", "file not found")
+    (tmp_path / "notes.txt").write_text("v 0 0 0\n")
+    rejects(tmp_path / "notes.txt", r"unsupported extension '\.txt'.*\.obj")
+    (tmp_path / "empty.obj").write_text("")
+    rejects(tmp_path / "empty.obj", "empty")
+    (tmp_path / "comments.obj").write_text("# only a comment\nv 0 0 0\n")
+    rejects(tmp_path / "comments.obj", "no triangle faces")
+    (tmp_path / "garbage.ply").write_text("this is not a ply file\n")
+    rejects(tmp_path / "garbage.ply", "could not be read")
+    nan_vertices = [*_CUBE_V[:-1], (1, float("nan"), 1)]
+    rejects(_write_obj(tmp_path / "nan.obj", nan_vertices, _CUBE_F, size=0.05), "NaN or infinite")
+    # Bottom and front sides removed: one six-edge hole, which filling small holes cannot close.
+    open_box = _CUBE_F[2:4] + _CUBE_F[6:]
+    rejects(_write_obj(tmp_path / "open.obj", _CUBE_V, open_box, size=0.05), r"open \(6 boundary edges\)")
+    rejects(_write_obj(tmp_path / "triangle.obj", _CUBE_V[:3], [(1, 2, 3)], size=0.05), "flat")
+    square = [(1, 2, 3), (1, 3, 4), (1, 3, 2), (1, 4, 3)]  # both sides of a square: closed but flat
+    rejects(_write_obj(tmp_path / "flat.obj", _CUBE_V[:4], square, size=0.05), "flat.*zero volume")
+    big = _write_obj(tmp_path / "big.obj", _CUBE_V, _CUBE_F, size=2.0)
+    rejects(big, r"largest extent is 2 m.*--scale 0\.05")
+    rejects(_write_obj(tmp_path / "tiny.obj", _CUBE_V, _CUBE_F, size=0.005), r"0\.005 m.*--scale")
+    accepted = load_user_mesh(big, scale=0.05)
+    assert accepted.max_dimension == pytest.approx(0.1)
+
+
+# --------------------------------------------------------------------------------------------------
+# Drake export
+# --------------------------------------------------------------------------------------------------
+def _load_into_plant(sdf: Path, *, ground: bool = False, point_contact: bool = False):
+    builder = DiagramBuilder()
+    config = MultibodyPlantConfig(
+        time_step=0.001,
+        contact_model="point" if point_contact else "hydroelastic_with_fallback",
+        use_sampled_output_ports=False,  # lets a test read contact results without stepping
+    )
+    plant, scene_graph = AddMultibodyPlant(config, builder)
+    instances = Parser(plant).AddModels(str(sdf))
+    if ground:
+        props = ProximityProperties()
+        # 1 cm slab, 1e6 Pa: a soft floor so the rigid object makes a hydroelastic contact with it.
+        AddCompliantHydroelasticPropertiesForHalfSpace(0.01, 1e6, props)
+        AddContactMaterial(friction=CoulombFriction(0.7, 0.7), properties=props)
+        plant.RegisterCollisionGeometry(plant.world_body(), RigidTransform(), HalfSpace(), "ground", props)
+    plant.Finalize()
+    diagram = builder.Build()
+    return diagram, plant, scene_graph, instances
+
+
+@pytest.mark.parametrize("name", ["box_00", "mug_00"])
+def test_written_model_parses_with_matching_mass_properties(tmp_path: Path, name: str) -> None:
+    model = get_object(name)
+    sdf = model.write_drake_model(tmp_path)
+    assert sdf.suffix == ".sdf" and sdf.parent.parent == tmp_path
+    _, plant, scene_graph, instances = _load_into_plant(sdf)
+    assert len(instances) == 1 and plant.GetModelInstanceName(instances[0]) == name
+    body = plant.GetBodyByName(body_name(name), instances[0])
+    assert body.default_mass() == pytest.approx(model.mass, rel=1e-12)
+    inertia = body.default_rotational_inertia().CopyToFullMatrix3()
+    np.testing.assert_allclose(inertia, model.inertia, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(body.default_com(), np.zeros(3), atol=1e-15)
+    inspector = scene_graph.model_inspector()
+    (geometry,) = plant.GetCollisionGeometriesForBody(body)
+    assert isinstance(inspector.GetShape(geometry), Mesh)
+    props = inspector.GetProximityProperties(geometry)
+    assert props.HasProperty("hydroelastic", "compliance_type")
+    friction = props.GetProperty("material", "coulomb_friction")
+    assert friction.dynamic_friction() == pytest.approx(model.friction)
+    assert len(plant.GetVisualGeometriesForBody(body)) == 1
+
+
+def test_convex_modes_declare_convex_pieces(tmp_path: Path) -> None:
+    model = get_object("lblock_01")
+    hull_sdf = model.write_drake_model(tmp_path, collision="convex_hull", hydroelastic=False)
+    _, plant, scene_graph, _ = _load_into_plant(hull_sdf, point_contact=True)
+    inspector = scene_graph.model_inspector()
+    (geometry,) = plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name(model.name)))
+    assert isinstance(inspector.GetShape(geometry), Convex)
+    assert not inspector.GetProximityProperties(geometry).HasProperty("hydroelastic", "compliance_type")
+
+    # CoACD on an L-shaped block is quick (~0.2 s): it must split the L into several convex parts.
+    pytest.importorskip("coacd")
+    pieces_sdf = model.write_drake_model(tmp_path, collision="convex_decomposition")
+    _, plant, scene_graph, _ = _load_into_plant(pieces_sdf)
+    inspector = scene_graph.model_inspector()
+    geometries = plant.GetCollisionGeometriesForBody(plant.GetBodyByName(body_name(model.name)))
+    assert len(geometries) >= 2
+    for geometry in geometries:
+        assert isinstance(inspector.GetShape(geometry), Convex)
+        assert inspector.GetProximityProperties(geometry).HasProperty("hydroelastic", "compliance_type")
+
+
+def test_rigid_hydroelastic_mesh_touches_a_compliant_floor(tmp_path: Path) -> None:
+    model = get_object("cylinder_00")
+    diagram, plant, _, _ = _load_into_plant(model.write_drake_model(tmp_path), ground=True)
+    context = diagram.CreateDefaultContext()
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    body = plant.GetBodyByName(body_name(model.name))
+    # 1 mm into the floor: the resting height is -bottom_z above the table top (z = 0).
+    plant.SetFreeBodyPose(plant_context, body, RigidTransform([0.0, 0.0, -model.bottom_z - 0.001]))
+    results = plant.get_contact_results_output_port().Eval(plant_context)
+    assert results.num_hydroelastic_contacts() == 1
+    assert results.num_point_pair_contacts() == 0
+
+
+def test_writing_is_cached_and_deterministic(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = get_object("fruit_00")
+    first = model.write_drake_model(tmp_path / "a")
+    again = get_object("fruit_00").write_drake_model(tmp_path / "b")
+    assert first.parent.name == again.parent.name, "the content hash names the folder"
+    for file in first.parent.iterdir():
+        assert file.read_bytes() == (again.parent / file.name).read_bytes(), file.name
+    # A second write of the same content must not regenerate anything.
+    import adadex_drake.objects.drake_export as drake_export
+
+    def fail(*args, **kwargs):
+        raise AssertionError("cached model was regenerated")
+
+    monkeypatch.setattr(drake_export, "_collision_meshes", fail)
+    assert model.write_drake_model(tmp_path / "a") == first
+    monkeypatch.undo()
+    other = model.write_drake_model(tmp_path / "a", hydroelastic=False)
+    assert other != first and len(list((tmp_path / "a").iterdir())) == 2
+
+
+def test_decimation_bounds_collision_faces(tmp_path: Path) -> None:
+    model = get_object("torus_00")
+    assert len(model.mesh.faces) > 300
+    sdf = model.write_drake_model(tmp_path, max_collision_faces=300)
+    collision = trimesh.load(sdf.parent / "collision.obj", process=True)
+    visual = trimesh.load(sdf.parent / "visual.obj", process=True)
+    assert len(collision.faces) <= 300 and collision.is_watertight
+    assert len(visual.faces) == len(model.mesh.faces)
+    assert collision.volume == pytest.approx(model.volume, rel=0.1)
+    _load_into_plant(sdf)  # the decimated mesh is still a valid Drake mesh
+
+
+def test_decimation_falls_back_to_the_full_mesh(tmp_path: Path) -> None:
+    mesh = get_object("tool_00").mesh  # 208 faces of thin features: 20 faces cannot stay closed
+    with pytest.warns(RuntimeWarning, match="watertight"):
+        result, ok = decimate_watertight(mesh, 20)
+    assert not ok and result is mesh
+
+
+def test_export_errors_are_clear(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = get_object("box_01")
+    with pytest.raises(ValueError, match="collision must be one of"):
+        model.write_drake_model(tmp_path, collision="voxels")  # type: ignore[arg-type]
+    monkeypatch.setitem(sys.modules, "coacd", None)  # makes `import coacd` fail
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(MissingDependencyError, match="pip install coacd"):
+            model.write_drake_model(tmp_path, collision="convex_decomposition")
