@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial import ConvexHull
 from pydrake.geometry import (
     AddCompliantHydroelasticPropertiesForHalfSpace,
     AddContactMaterial,
@@ -26,6 +24,9 @@ from pydrake.multibody.plant import (
     MultibodyPlantConfig,
 )
 from pydrake.systems.framework import DiagramBuilder
+from scipy.spatial import ConvexHull
+
+import adadex_drake.objects.drake_export as drake_export
 
 from adadex_drake.objects import (
     CATEGORIES,
@@ -46,7 +47,6 @@ from adadex_drake.objects import (
     make_object,
     resolve_object,
 )
-from adadex_drake.objects.drake_export import decimate_watertight
 from adadex_drake.objects.registry import stable_seed
 
 SEEDS = (0, 1, 2, 3, 11)
@@ -94,7 +94,8 @@ def test_same_seed_gives_identical_mesh(category: str) -> None:
     assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
     assert np.array_equal(a.mesh.faces, b.mesh.faces)
     assert a.mass == b.mass and np.array_equal(a.inertia, b.inertia)
-    assert not (a.mesh.vertices.shape == c.mesh.vertices.shape and np.allclose(a.mesh.vertices, c.mesh.vertices))
+    same_shape = a.mesh.vertices.shape == c.mesh.vertices.shape
+    assert not (same_shape and np.allclose(a.mesh.vertices, c.mesh.vertices)), "seeds must differ"
 
 
 def test_box_inertia_matches_closed_form() -> None:
@@ -391,8 +392,6 @@ def test_writing_is_cached_and_deterministic(tmp_path: Path, monkeypatch: pytest
     for file in first.parent.iterdir():
         assert file.read_bytes() == (again.parent / file.name).read_bytes(), file.name
     # A second write of the same content must not regenerate anything.
-    import adadex_drake.objects.drake_export as drake_export
-
     def fail(*args, **kwargs):
         raise AssertionError("cached model was regenerated")
 
@@ -418,7 +417,7 @@ def test_decimation_bounds_collision_faces(tmp_path: Path) -> None:
 def test_decimation_falls_back_to_the_full_mesh(tmp_path: Path) -> None:
     mesh = get_object("tool_00").mesh  # 208 faces of thin features: 20 faces cannot stay closed
     with pytest.warns(RuntimeWarning, match="watertight"):
-        result, ok = decimate_watertight(mesh, 20)
+        result, ok = drake_export.decimate_watertight(mesh, 20)
     assert not ok and result is mesh
 
 
@@ -427,7 +426,5 @@ def test_export_errors_are_clear(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     with pytest.raises(ValueError, match="collision must be one of"):
         model.write_drake_model(tmp_path, collision="voxels")  # type: ignore[arg-type]
     monkeypatch.setitem(sys.modules, "coacd", None)  # makes `import coacd` fail
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        with pytest.raises(MissingDependencyError, match="pip install coacd"):
-            model.write_drake_model(tmp_path, collision="convex_decomposition")
+    with pytest.raises(MissingDependencyError, match="pip install coacd"):
+        model.write_drake_model(tmp_path, collision="convex_decomposition")

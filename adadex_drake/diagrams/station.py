@@ -170,9 +170,14 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hard
     builder.ExportOutput(plant.get_state_output_port(), "plant.state")
 
     if meshcat is not None:
-        from pydrake.visualization import AddDefaultVisualization
+        from pydrake.lcm import DrakeLcm
+        from pydrake.systems.lcm import LcmBuses
+        from pydrake.visualization import ApplyVisualizationConfig, VisualizationConfig
 
-        AddDefaultVisualization(builder, meshcat=meshcat)
+        # MeshCat only: the null LCM URL keeps Drake from opening a UDP multicast socket for LCM viewers.
+        ApplyVisualizationConfig(VisualizationConfig(publish_contacts=True), builder, plant=plant,
+                                 scene_graph=scene_graph, meshcat=meshcat,
+                                 lcm=DrakeLcm(LcmBuses.kLcmUrlMemqNull))
 
     station = GraspStation()
     builder.BuildInto(station)

@@ -180,7 +180,9 @@ def decimate_watertight(mesh: trimesh.Trimesh, max_faces: int) -> tuple[trimesh.
     for fraction in (1.0, 0.9, 0.75, 0.6):
         target = max(4, int(max_faces * fraction))
         vertices, faces = fast_simplification.simplify(
-            np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32), target_count=target
+            np.asarray(mesh.vertices, dtype=np.float64),
+            np.asarray(mesh.faces, dtype=np.int32),
+            target_count=target,
         )
         candidate = trimesh.Trimesh(vertices, faces, process=True)
         if (

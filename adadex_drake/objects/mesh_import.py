@@ -130,7 +130,8 @@ def _read_mesh(path: Path) -> trimesh.Trimesh:
 
 
 def _check_size(path: Path, mesh: trimesh.Trimesh, scale: float) -> None:
-    size = float(np.max(mesh.extents))
+    points = np.asarray(mesh.vertices)[np.unique(mesh.faces)]  # stray unreferenced vertices do not count
+    size = float(np.max(points.max(axis=0) - points.min(axis=0)))
     lo, hi = SIZE_RANGE_M
     if lo <= size <= hi:
         return
@@ -169,7 +170,9 @@ def _repair(path: Path, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
         if open_edges == 0:
             problem = f"the mesh is non-manifold ({shared_edges} edges are shared by more than two faces)"
         else:
-            problem = f"the mesh is open ({open_edges} boundary edges) and filling small holes did not close it"
+            problem = (
+                f"the mesh is open ({open_edges} boundary edges) and filling small holes did not close it"
+            )
         raise MeshImportError(
             path, problem + "; close it in a mesh editor (e.g. Blender's 3D-print toolbox) and try again"
         )

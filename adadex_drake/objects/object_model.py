@@ -16,7 +16,7 @@ Objects come from `adadex_drake.objects.procedural` (seeded categories), from
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -66,7 +66,7 @@ class ObjectModel:
         split: One of `SPLIT_NAMES`.
         mesh: Closed (watertight), consistently wound triangle mesh in the object frame O (metres),
             origin at the centre of mass, z up in the canonical resting pose. Treat it as read-only: the
-            registry may share one instance between callers.
+            mass properties were computed from it and the export cache is keyed by its content.
         mass: Mass (kg), > 0.
         inertia: 3x3 rotational inertia (kg m^2) about the centre of mass, expressed in O. Symmetric
             positive definite; off-diagonal entries are the tensor's entries (``I_xy = -sum m x y``), the
@@ -88,7 +88,7 @@ class ObjectModel:
     rgb: tuple[float, float, float]
     friction: float = DEFAULT_FRICTION
     seed: int = 0
-    max_collision_faces: int = field(default=DEFAULT_MAX_COLLISION_FACES)
+    max_collision_faces: int = DEFAULT_MAX_COLLISION_FACES
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME_PATTERN.match(self.name):
@@ -101,9 +101,13 @@ class ObjectModel:
         if not isinstance(self.mesh, trimesh.Trimesh):
             raise TypeError(f"ObjectModel {self.name}: mesh must be a trimesh.Trimesh, got {type(self.mesh)}")
         if len(self.mesh.faces) == 0 or not self.mesh.is_watertight or not self.mesh.is_winding_consistent:
-            raise ValueError(f"ObjectModel {self.name}: mesh must be closed (watertight) and consistently wound")
+            raise ValueError(
+                f"ObjectModel {self.name}: mesh must be closed (watertight) and consistently wound"
+            )
         if not self.mesh.volume > 0:
-            raise ValueError(f"ObjectModel {self.name}: mesh volume {self.mesh.volume:.3g} m^3 is not positive")
+            raise ValueError(
+                f"ObjectModel {self.name}: mesh volume {self.mesh.volume:.3g} m^3 is not positive"
+            )
         com = np.asarray(self.mesh.center_mass)
         if np.linalg.norm(com) > _COM_TOLERANCE_M:
             raise ValueError(
@@ -261,11 +265,13 @@ class ObjectModel:
         # Imported here: drake_export needs only this module's constants, not the other way round.
         from adadex_drake.objects.drake_export import write_drake_model
 
+        if max_collision_faces is None:
+            max_collision_faces = self.max_collision_faces
         return write_drake_model(
             self,
             directory,
             collision=collision,
-            max_collision_faces=self.max_collision_faces if max_collision_faces is None else max_collision_faces,
+            max_collision_faces=max_collision_faces,
             hydroelastic=hydroelastic,
         )
 

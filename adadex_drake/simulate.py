@@ -1,0 +1,100 @@
+"""Run one grasp episode in the Drake grasp station.
+
+    python -m adadex_drake.simulate                       # default object (box_00), hydroelastic contact
+    python -m adadex_drake.simulate --object cylinder_03 --seed 4 --contact point
+    python -m adadex_drake.simulate --object my_mug.obj --scale 0.001 --meshcat
+    python -m adadex_drake.simulate --record episode.html
+    python -m adadex_drake.simulate --list-objects
+
+Prints the stage timeline, the tactile reading per pad at the pre-lift moment and the outcome; the last
+line is `result: success` or `result: failure: <reason>`. Exit status 0 on success, 1 on failure, 2 on
+bad input.
+"""
+
+import argparse
+import sys
+
+from adadex_drake.hand.spec import shadow_hand_spec
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m adadex_drake.simulate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--object", default=None, help="registry name or mesh file (.obj/.stl/.ply); default box_00")
+    p.add_argument("--scale", type=float, default=1.0, help="scale applied to a mesh file (e.g. 0.001 for mm)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the object placement and camera noise")
+    p.add_argument("--contact", choices=["hydroelastic", "point"], default=None, help="contact model")
+    p.add_argument("--scenario", default=None, help="scenario YAML (default: the shipped default.yaml)")
+    p.add_argument("--meshcat", action="store_true", help="serve MeshCat on 127.0.0.1 and keep it up until Ctrl-C")
+    p.add_argument("--record", metavar="OUT.html", default=None, help="write a standalone MeshCat replay")
+    p.add_argument("--list-objects", action="store_true", help="print split, category, name of every object")
+    p.add_argument("--hardware", action="store_true", help="drive a real hand over LCM (not available yet)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from adadex_drake.objects.registry import DEFAULT_OBJECT, list_objects
+
+    if args.list_objects:
+        for e in list_objects():
+            print(f"{e.split}\t{e.category}\t{e.name}")
+        return 0
+    if args.hardware:
+        print("error: hardware mode (LCM) is not implemented yet", file=sys.stderr)
+        return 2
+
+    from adadex_drake.scenario import load_scenario
+
+    try:
+        scenario = load_scenario(filename=args.scenario)
+        scenario.object = args.object or scenario.object or DEFAULT_OBJECT
+        scenario.object_scale = args.scale
+        scenario.seed = args.seed
+        scenario.point_cloud.seed = args.seed
+        if args.contact:
+            scenario.contact = args.contact
+        scenario.validate()
+        from adadex_drake.objects.registry import resolve_object
+
+        resolve_object(scenario.object, scale=scenario.object_scale)  # clear errors for bad meshes first
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    meshcat = None
+    if args.meshcat or args.record:
+        from pydrake.geometry import Meshcat, MeshcatParams
+
+        meshcat = Meshcat(MeshcatParams(host="localhost"))
+        if args.meshcat:
+            print(f"MeshCat: {meshcat.web_url()}")
+
+    from adadex_drake.eval.episode import run_episode
+
+    print(f"object {scenario.object} (scale {scenario.object_scale}), contact {scenario.contact}, seed {scenario.seed}")
+    result = run_episode(scenario, meshcat=meshcat, record=args.record)
+    print("stage timeline (s):")
+    for stage, t in result.timeline:
+        print(f"  {t:6.2f}  {stage}")
+    print("tactile at pre-lift (pad: force N, intensity):")
+    for pad, f, c in zip(shadow_hand_spec().pad_names(), result.tactile_force, result.tactile_intensity):
+        print(f"  {pad:>4}: {f:6.2f} N  {c:4.2f}")
+    print(f"object rise {result.object_rise:.3f} m, slip in hand during hold {result.slip * 100:.2f} cm")
+    print(f"simulated {result.sim_time:.2f} s in {result.wall_time:.1f} s wall "
+          f"(real-time factor {result.sim_time / result.wall_time:.2f})")
+    if args.meshcat:
+        print(f"MeshCat still serving at {meshcat.web_url()}; press Ctrl-C to quit")
+        try:
+            import time
+
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    print("result: success" if result.success else f"result: failure: {result.reason}")
+    return 0 if result.success else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
