@@ -62,6 +62,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     criteria = criteria or SuccessCriteria()
     wall0 = time.perf_counter()
     pipeline = pipeline or MakeGraspPipeline(scenario, meshcat)
+    build_time = time.perf_counter() - wall0
     station = pipeline.station
     simulator = Simulator(pipeline.diagram)
     ctx = simulator.get_mutable_context()
@@ -88,6 +89,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     seq_ctx = pipeline.sequencer.GetMyContextFromRoot(ctx)
     status_port = pipeline.sequencer.get_status_output_port()
     simulator.Initialize()
+    sim_wall0 = time.perf_counter()
     marks: dict[str, tuple[float, RigidTransform]] = {}
     tactile = (np.zeros(6), np.zeros(6))
     step = 0.05
@@ -104,6 +106,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
         if mode in (Mode.DONE, Mode.FAILED):
             break
     status = status_port.Eval(seq_ctx)
+    sim_wall = time.perf_counter() - sim_wall0
     if meshcat is not None and record:
         meshcat.StopRecording()
         meshcat.PublishRecording()
@@ -133,7 +136,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     return EpisodeResult(success=not reason, reason=reason, timeline=list(status.timeline),
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
-                         target=target)
+                         target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall})
 
 
 def _draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:

@@ -1,0 +1,57 @@
+"""Simulation speed of one full grasp episode (reach, grasp, lift 0.2 m, hold 1 s).
+
+For each contact model and object it runs the episode in a fresh subprocess (so peak memory is per run)
+and prints: simulated time, wall time of the simulation loop, real-time factor (simulated / wall),
+diagram build time, total wall time, peak resident memory and the outcome.
+
+    python benchmarks/sim_speed.py [--objects box_00,fruit_00] [--contacts point,hydroelastic] [--seed 0]
+
+box_00 is a 12-triangle box mesh (as cheap as a primitive); fruit_00 is a bumpy ellipsoid whose collision
+mesh is decimated to 800 triangles. Single-threaded: run it on an otherwise idle core.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+CHILD = r"""
+import json, resource, sys
+from adadex_drake.scenario import load_scenario
+from adadex_drake.eval.episode import run_episode
+s = load_scenario()
+s.object, s.contact, s.seed = sys.argv[1], sys.argv[2], int(sys.argv[3])
+s.validate()
+r = run_episode(s, log=lambda *a: None)
+print(json.dumps(dict(sim=r.sim_time, sim_wall=r.extras["sim_wall_time"], build=r.extras["build_time"],
+                      wall=r.wall_time, rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      success=r.success, reason=r.reason)))
+"""
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", default="box_00,fruit_00")
+    p.add_argument("--contacts", default="point,hydroelastic")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    print(f"{'contact':<13}{'object':<11}{'sim s':>7}{'loop s':>8}{'RTF':>6}{'build s':>9}{'total s':>9}"
+          f"{'peak MB':>9}  outcome")
+    for contact in args.contacts.split(","):
+        for obj in args.objects.split(","):
+            out = subprocess.run([sys.executable, "-c", CHILD, obj, contact, str(args.seed)], env=env,
+                                 capture_output=True, text=True)
+            if out.returncode != 0:
+                print(f"{contact:<13}{obj:<11} failed to run:\n{out.stderr[-2000:]}")
+                continue
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            outcome = "success" if r["success"] else f"failure: {r['reason']}"
+            print(f"{contact:<13}{obj:<11}{r['sim']:7.2f}{r['sim_wall']:8.2f}{r['sim'] / r['sim_wall']:6.2f}"
+                  f"{r['build']:9.2f}{r['wall']:9.2f}{r['rss_mb']:9.0f}  {outcome}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,118 @@
+"""The grasp station and a full episode, diagram-based."""
+
+import numpy as np
+import pytest
+from pydrake.systems.framework import LeafSystem
+
+from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+from adadex_drake.diagrams.station import MakeGraspStation
+from adadex_drake.eval.episode import PARK_POSITION_W, run_episode
+from adadex_drake.hand.state import STATE_DIM, HandState
+from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
+from adadex_drake.planning.reach_planner import ReachPlanner
+from adadex_drake.scenario import load_scenario
+
+STATION_PORTS_OUT = ["hand.state_estimated", "hand.velocity_estimated", "tactile.force", "tactile.intensity",
+                     "tactile.in_contact", "tactile.contact_points_W", "tactile.patch", "object.point_cloud"]
+
+
+def _scenario(**kw):
+    s = load_scenario(data="{}")
+    s.contact = kw.pop("contact", "point")  # point contact keeps the suite fast
+    for k, v in kw.items():
+        setattr(s, k, v)
+    return s.validate()
+
+
+def test_default_scenario_file_loads():
+    s = load_scenario()
+    assert s.object == "box_00" and s.plant.contact_model == "hydroelastic_with_fallback"
+    with pytest.raises(ValueError, match="contact"):
+        load_scenario(data="contact: soft")
+
+
+def test_station_exports_the_documented_ports():
+    station = MakeGraspStation(_scenario())
+    assert station.GetInputPort("hand.desired_state").size() == STATE_DIM
+    for name in STATION_PORTS_OUT:
+        assert station.HasOutputPort(name), name
+    assert station.plant.num_positions() == 28 + 7
+    with pytest.raises(NotImplementedError, match="hardware"):
+        MakeGraspStation(_scenario(), hardware=True)
+
+
+def test_desired_state_holds_the_hand_where_commanded():
+    station = MakeGraspStation(_scenario())
+    from pydrake.systems.analysis import Simulator
+
+    sim = Simulator(station)
+    ctx = sim.get_mutable_context()
+    station.place_object(ctx, np.random.default_rng(0))
+    s = HandState([0.1, 0.3, 0.3], [0.9, 0.1, 0.3, 0.2], np.full(22, 0.2)).clamped()
+    station.hand.set_hand_state(station.plant_context(ctx), s)
+    station.set_root_chart(ctx, s.X_AP())
+    target = HandState(s.p + [0.02, 0.0, -0.03], s.q, s.j)
+    station.GetInputPort("hand.desired_state").FixValue(ctx, target.to_vector())
+    sim.AdvanceTo(0.5)
+    out = HandState.from_vector(station.GetOutputPort("hand.state_estimated").Eval(ctx))
+    np.testing.assert_allclose(out.p, target.p, atol=2e-3)
+
+
+def test_ik_pregrasp_is_collision_free_against_the_true_object():
+    station = MakeGraspStation(_scenario())
+    ctx = station.CreateDefaultContext()
+    station.place_object(ctx, np.random.default_rng(1))
+    pc = station.plant_context(ctx)
+    station.hand.set_hand_state(pc, HandState(PARK_POSITION_W, [1, 0, 0, 0], np.zeros(22)))
+    xyz = station.GetOutputPort("object.point_cloud").Eval(ctx).xyzs().T
+    grasp = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
+    plan = ReachPlanner(xyz, 0.0).plan(grasp)
+    assert plan.min_clearance >= 0.0075
+    # Check with the simulated scene's real geometry, not the planner's hull.
+    station.hand.set_hand_state(pc, plan.pregrasp)
+    sg_ctx = station.scene_graph.GetMyContextFromRoot(ctx) if False else station.GetSubsystemContext(
+        station.scene_graph, ctx)
+    query = station.scene_graph.get_query_output_port().Eval(sg_ctx)
+    inspector = query.inspector()
+    hand_geoms = {g for b in station.plant.GetBodyIndices(station.hand.instance)
+                  for g in station.plant.GetCollisionGeometriesForBody(station.plant.get_body(b))}
+    distances = [p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(0.1)
+                 if (p.id_A in hand_geoms) != (p.id_B in hand_geoms)]
+    assert not distances or min(distances) > 0.0, inspector
+
+
+def test_full_episode_on_a_box_succeeds():
+    result = run_episode(_scenario(object="box_00", seed=0), log=lambda *a: None)
+    assert result.success, result.reason
+    stages = [s for s, _ in result.timeline]
+    assert stages == ["reach", "approach", "close", "settle", "pre_lift", "lift", "hold", "done"]
+    assert result.object_rise > 0.16
+    # The grasp is held by touch: the thumb and at least one finger press.
+    assert result.tactile_force[4] > 1.0 and result.tactile_force[:4].max() > 0.1
+
+
+class _AirGrasp(LeafSystem):
+    """A proposer that aims the heuristic grasp 15 cm beside the object: the hand closes on air."""
+
+    def __init__(self):
+        super().__init__()
+        from pydrake.common.value import AbstractValue
+        from pydrake.perception import PointCloud
+
+        self._proposer = HeuristicGraspProposer(table_top_z=0.0)
+        self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
+        self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc)
+
+    def _calc(self, context, output):
+        xyz = self.get_input_port(0).Eval(context).xyzs().T
+        s = self._proposer.propose(xyz)
+        output.SetFromVector(HandState(s.p + [0.0, -0.15, 0.0], s.q, s.j).to_vector())
+
+
+def test_episode_closing_on_air_fails():
+    scenario = _scenario(object="box_00", seed=0)
+    pipeline = MakeGraspPipeline(scenario, proposer=_AirGrasp())
+    result = run_episode(scenario, pipeline=pipeline, log=lambda *a: None)
+    assert not result.success
+    assert "not lifted" in result.reason
+    assert np.all(result.tactile_force < 0.01)
