@@ -12,15 +12,23 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.geometry import Meshcat, Rgba
+from pydrake.geometry import Meshcat, Rgba, Sphere
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
 from adadex_drake.hand.model import chart_centred_on
+from adadex_drake.hand.sdf import PART_COLOURS
+from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState, quat_geodesic_angle
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import Mode
+from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
+from adadex_drake.systems.tactile_mapper import map_tactile
+
+# Contact-id colours in MeshCat: grey for no contact, then the hand-part colours of the SDFormat visuals.
+PAD_COLOURS = {0: (0.75, 0.75, 0.75), **{k: PART_COLOURS[name][:3]
+                                         for k, name in enumerate(shadow_hand_spec().pad_names(), start=1)}}
 
 
 @dataclass
@@ -101,6 +109,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             marks["pre_lift"] = (ctx.get_time(), _X_PO(station, st_ctx))
             tactile = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
                        station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
+            if meshcat is not None:
+                _draw_touch(meshcat, station, st_ctx, scenario)
         if mode == Mode.HOLD and "hold" not in marks:
             marks["hold"] = (ctx.get_time(), _X_PO(station, st_ctx))
         if mode in (Mode.DONE, Mode.FAILED):
@@ -142,3 +152,26 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
 def _draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:
     cloud = station.GetOutputPort("object.point_cloud").Eval(st_ctx)
     meshcat.SetObject("/perception/object_cloud", cloud, point_size=0.004, rgba=Rgba(0.1, 0.6, 1.0, 1.0))
+
+
+def _draw_touch(meshcat: Meshcat, station, st_ctx, scenario: Scenario) -> None:
+    """At the pre-lift moment: the object cloud coloured by contact id (P_vt's k) and one sphere per pad
+    whose size and colour grow with its intensity."""
+    cloud = station.GetOutputPort("object.point_cloud").Eval(st_ctx)
+    xyz, rgb = point_cloud_to_numpy(cloud)
+    if len(xyz) == 0:
+        return
+    in_contact = station.GetOutputPort("tactile.in_contact").Eval(st_ctx)
+    intensity = station.GetOutputPort("tactile.intensity").Eval(st_ctx)
+    points = station.GetOutputPort("tactile.contact_points_W").Eval(st_ctx)
+    p_vt = map_tactile(xyz, rgb if rgb is not None else np.full_like(xyz, 0.5), in_contact, intensity, points,
+                       scenario.tactile.mapping_radius)
+    colours = np.array([PAD_COLOURS[int(k)] for k in p_vt[:, 6]])
+    meshcat.SetObject("/perception/object_cloud", numpy_to_point_cloud(xyz, colours), point_size=0.004)
+    pc = station.plant_context(st_ctx)
+    for pad in range(1, 7):
+        X_WF = station.hand.pad_frame(pad).CalcPoseInWorld(pc)
+        c = float(intensity[pad - 1])
+        path = f"/tactile/pad_{pad}"
+        meshcat.SetObject(path, Sphere(0.003 + 0.007 * c), Rgba(*PAD_COLOURS[pad], 0.4 + 0.6 * c))
+        meshcat.SetTransform(path, X_WF)
