@@ -27,6 +27,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=None, help="scenario YAML (default: the shipped default.yaml)")
     p.add_argument("--meshcat", action="store_true", help="serve MeshCat on 127.0.0.1 and keep it up until Ctrl-C")
     p.add_argument("--record", metavar="OUT.html", default=None, help="write a standalone MeshCat replay")
+    p.add_argument("--push-test", action="store_true",
+                   help="after the hold, push the object with 1 g along +-x, +-y, +-z (stricter peer protocol)")
     p.add_argument("--list-objects", action="store_true", help="print split, category, name of every object")
     p.add_argument("--hardware", action="store_true", help="drive a real hand over LCM (not available yet)")
     return p
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     from adadex_drake.eval.episode import run_episode
 
     print(f"object {scenario.object} (scale {scenario.object_scale}), contact {scenario.contact}, seed {scenario.seed}")
-    result = run_episode(scenario, meshcat=meshcat, record=args.record)
+    result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test)
     print("stage timeline (s):")
     for stage, t in result.timeline:
         print(f"  {t:6.2f}  {stage}")

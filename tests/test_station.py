@@ -116,3 +116,15 @@ def test_episode_closing_on_air_fails():
     assert not result.success
     assert "not lifted" in result.reason
     assert np.all(result.tactile_force < 0.01)
+
+
+def test_push_test_pushes_the_held_object():
+    from adadex_drake.eval.episode import SuccessCriteria
+
+    scenario = _scenario(object="box_00", seed=0)
+    ok = run_episode(scenario, push_test=True, log=lambda *a: None)
+    assert ok.success, ok.reason
+    # With a 0.1 mm tolerance the same 1 g pushes must register as giving way.
+    strict = run_episode(scenario, push_test=True, criteria=SuccessCriteria(push_max_displacement=1e-4),
+                         log=lambda *a: None)
+    assert not strict.success and strict.reason.startswith("push test")

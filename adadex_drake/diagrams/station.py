@@ -12,7 +12,8 @@ Exported ports (the same names in simulation and on hardware):
     tactile.contact_points_W (18, m), tactile.patch (12: area m^2, peak pressure Pa per pad)
     object.point_cloud (PointCloud, xyz + rgb, world frame; rendered on demand, ~0.1 s)
     camera_<name>.rgb_image, camera_<name>.depth_image
-  simulation only (ground truth, for evaluation and data collection):
+  simulation only (ground truth and disturbances, for evaluation and data collection):
+    input plant.applied_spatial_force (list of ExternallyAppliedSpatialForce)
     hand.point_cloud ((M, 4) x y z part, world), plant.contact_results, plant.body_poses, plant.state
 """
 
@@ -165,6 +166,8 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hard
         builder.ExportOutput(sensor.color_image_output_port(), f"camera_{name}.rgb_image")
         builder.ExportOutput(sensor.depth_image_32F_output_port(), f"camera_{name}.depth_image")
     builder.ExportOutput(hand_cloud.GetOutputPort("hand.point_cloud"), "hand.point_cloud")
+    # Simulation-only disturbance input (push tests); unconnected means no external force.
+    builder.ExportInput(plant.get_applied_spatial_force_input_port(), "plant.applied_spatial_force")
     builder.ExportOutput(plant.get_contact_results_output_port(), "plant.contact_results")
     builder.ExportOutput(plant.get_body_poses_output_port(), "plant.body_poses")
     builder.ExportOutput(plant.get_state_output_port(), "plant.state")

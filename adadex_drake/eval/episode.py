@@ -6,6 +6,11 @@ Success (the paper's criterion, made exact):
   - held without slipping: from the start to the end of the 1 s hold after lift-off, the object's pose in
     the palm frame moves by less than `max_slip` (2 cm) and turns by less than `max_slip_angle` (15 deg).
 Both must hold. The failure reason names the first that does not.
+
+Optional stricter test (`push_test=True`, after the protocols of BODex / DexGraspBench): after the hold, a
+force of 1 g times the object's mass is applied at its centre of mass along +x, -x, +y, -y, +z, -z in
+turn (`push_duration` each, with a rest in between); the grasp passes if the object's pose in the palm
+frame never moves more than 5 cm or turns more than 15 deg from where it was at the end of the hold.
 """
 
 import time
@@ -14,6 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.geometry import Meshcat, Rgba, Sphere
 from pydrake.math import RigidTransform
+from pydrake.multibody.math import SpatialForce
+from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.systems.analysis import Simulator
 
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
@@ -36,6 +43,10 @@ class SuccessCriteria:
     min_rise_fraction: float = 0.8
     max_slip: float = 0.02  # m
     max_slip_angle: float = np.deg2rad(15.0)  # rad
+    push_duration: float = 0.5  # s per direction
+    push_rest: float = 0.2  # s between pushes
+    push_max_displacement: float = 0.05  # m
+    push_max_angle: float = np.deg2rad(15.0)  # rad
 
 
 @dataclass
@@ -65,7 +76,7 @@ def _X_PO(station, ctx) -> RigidTransform:
 
 def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: str | None = None,
                 pipeline: GraspPipeline | None = None, criteria: SuccessCriteria | None = None,
-                max_sim_time: float = 20.0, log=print) -> EpisodeResult:
+                max_sim_time: float = 20.0, push_test: bool = False, log=print) -> EpisodeResult:
     """Runs one grasp episode of `scenario` (seeded by `scenario.seed`) and returns its outcome."""
     criteria = criteria or SuccessCriteria()
     wall0 = time.perf_counter()
@@ -142,11 +153,43 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     elif slip > criteria.max_slip or slip_angle > criteria.max_slip_angle:
         reason = f"object slipped in the hand during the hold ({slip * 100:.1f} cm, {np.rad2deg(slip_angle):.0f} deg)"
     else:
-        reason = ""
+        reason = push_test_reason(simulator, station, st_ctx, criteria) if push_test else ""
     return EpisodeResult(success=not reason, reason=reason, timeline=list(status.timeline),
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
                          target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall})
+
+
+def push_test_reason(simulator: Simulator, station, st_ctx, criteria: SuccessCriteria) -> str:
+    """Pushes the held object with 1 g along each world axis; returns "" or the failure reason."""
+    port = station.GetInputPort("plant.applied_spatial_force")
+    body = station.object_body
+    weight = 9.81 * body.default_mass()
+    X0 = _X_PO(station, st_ctx)
+    ctx = simulator.get_mutable_context()
+    dt = 0.02
+    for axis, name in enumerate("xyz"):
+        for sign in (+1.0, -1.0):
+            force = ExternallyAppliedSpatialForce()
+            force.body_index = body.index()
+            force.p_BoBq_B = body.default_com()
+            f = np.zeros(3)
+            f[axis] = sign * weight
+            force.F_Bq_W = SpatialForce(np.zeros(3), f)
+            port.FixValue(st_ctx, [force])
+            t_end = ctx.get_time() + criteria.push_duration
+            while ctx.get_time() < t_end - 1e-9:
+                simulator.AdvanceTo(ctx.get_time() + dt)
+                X = _X_PO(station, st_ctx)
+                moved = float(np.linalg.norm(X.translation() - X0.translation()))
+                turned = quat_geodesic_angle(X.rotation().ToQuaternion().wxyz(), X0.rotation().ToQuaternion().wxyz())
+                if moved > criteria.push_max_displacement or turned > criteria.push_max_angle:
+                    port.FixValue(st_ctx, [])
+                    return (f"push test: the object gave way to a 1 g push along {'+' if sign > 0 else '-'}{name} "
+                            f"({moved * 100:.1f} cm, {np.rad2deg(turned):.0f} deg)")
+            port.FixValue(st_ctx, [])
+            simulator.AdvanceTo(ctx.get_time() + criteria.push_rest)
+    return ""
 
 
 def _draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:
