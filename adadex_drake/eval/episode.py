@@ -101,6 +101,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
         station.hand.set_hand_state(pc, HandState(PARK_POSITION_W, target.q, np.zeros(22)))
         station.set_root_chart(st_ctx, chart_centred_on(target))
     if meshcat is not None:
+        # Look at the table from the front-left, close enough to see the fingers.
+        meshcat.SetCameraPose([-0.45, 0.35, 0.45], [0.0, 0.0, 0.12])
         _draw_cloud(meshcat, station, st_ctx)
         if record:
             meshcat.StartRecording(set_visualizations_while_recording=False)
