@@ -9,7 +9,6 @@ pre-grasp to the grasp is a straight palm motion, checked for clearance at waypo
 """
 
 
-import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,10 +31,9 @@ from pydrake.solvers import SnoptSolver, Solve
 from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.hand.model import AddShadowHand, hand_collision_geometries
-from adadex_drake.hand.sdf import generate_hand_sdf
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.planning.hand_kinematics import PadKinematics
+from adadex_drake.planning.hand_kinematics import PadKinematics, kinematic_hand_sdf
 from adadex_drake.planning.interpolation import interpolate
 
 
@@ -73,12 +71,6 @@ class PlanningError(RuntimeError):
     """No collision-free pre-grasp was found."""
 
 
-def _plain_hand_sdf(spec: HandSpec) -> str:
-    # Planning needs shapes and distances only: no hydroelastic meshes (they cost time to build).
-    return re.sub(r"<drake:proximity_properties>.*?</drake:proximity_properties>", "",
-                  generate_hand_sdf(spec), flags=re.S)
-
-
 def _hull_shape(points_W: np.ndarray) -> Convex:
     hull = trimesh.convex.convex_hull(np.asarray(points_W, dtype=float))
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in hull.vertices]
@@ -101,7 +93,7 @@ class ReachPlanner:
         plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
         with tempfile.TemporaryDirectory(prefix="adadex_plan_") as tmp:
             sdf = Path(tmp) / "hand_plain.sdf"
-            sdf.write_text(_plain_hand_sdf(self.spec))
+            sdf.write_text(kinematic_hand_sdf(self.spec))
             self.hand = AddShadowHand(plant, spec=self.spec, sdf_path=sdf)
         world = plant.world_body()
         plant.RegisterCollisionGeometry(world, RigidTransform(), _hull_shape(pts), "object_hull",
