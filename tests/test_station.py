@@ -70,15 +70,13 @@ def test_ik_pregrasp_is_collision_free_against_the_true_object():
     assert plan.min_clearance >= 0.0075
     # Check with the simulated scene's real geometry, not the planner's hull.
     station.hand.set_hand_state(pc, plan.pregrasp)
-    sg_ctx = station.scene_graph.GetMyContextFromRoot(ctx) if False else station.GetSubsystemContext(
-        station.scene_graph, ctx)
+    sg_ctx = station.GetSubsystemContext(station.scene_graph, ctx)
     query = station.scene_graph.get_query_output_port().Eval(sg_ctx)
-    inspector = query.inspector()
     hand_geoms = {g for b in station.plant.GetBodyIndices(station.hand.instance)
                   for g in station.plant.GetCollisionGeometriesForBody(station.plant.get_body(b))}
     distances = [p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(0.1)
                  if (p.id_A in hand_geoms) != (p.id_B in hand_geoms)]
-    assert not distances or min(distances) > 0.0, inspector
+    assert not distances or min(distances) > 0.0, min(distances)
 
 
 def test_full_episode_on_a_box_succeeds():
