@@ -64,7 +64,6 @@ class Scenario:
 
     object: str = "box_00"
     object_scale: float = 1.0
-    object_mass: float = 0.0  # kg; 0 = from the category's density
     object_collision: str = "auto"
     contact: str = "hydroelastic"
     seed: int = 0

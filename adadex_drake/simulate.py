@@ -57,9 +57,6 @@ def main(argv: list[str] | None = None) -> int:
         if args.contact:
             scenario.contact = args.contact
         scenario.validate()
-        from adadex_drake.objects.registry import resolve_object
-
-        resolve_object(scenario.object, scale=scenario.object_scale)  # clear errors for bad meshes first
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -75,7 +72,14 @@ def main(argv: list[str] | None = None) -> int:
     from adadex_drake.eval.episode import run_episode
 
     print(f"object {scenario.object} (scale {scenario.object_scale}), contact {scenario.contact}, seed {scenario.seed}")
-    result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test)
+    from adadex_drake.objects import MeshImportError, MissingDependencyError
+    from adadex_drake.objects.registry import UnknownObjectError
+
+    try:
+        result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test)
+    except (MeshImportError, UnknownObjectError, MissingDependencyError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print("stage timeline (s):")
     for stage, t in result.timeline:
         print(f"  {t:6.2f}  {stage}")

@@ -35,7 +35,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.hand.model import AddShadowHand, HandModel, apply_hand_collision_filters
 from adadex_drake.objects.object_model import ObjectModel, body_name
-from adadex_drake.objects.registry import drake_model_path
+from adadex_drake.objects.registry import cache_dir, resolve_object
 from adadex_drake.perception_config import default_cameras
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.hand_point_cloud import HandPointCloud
@@ -127,11 +127,8 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hard
 
     _add_table(plant, scenario.table)
     hand = AddShadowHand(plant)
-    from adadex_drake.objects.registry import resolve_object  # category decides the collision mode
-
-    category = resolve_object(scenario.object, scale=scenario.object_scale).category
-    model, sdf = drake_model_path(scenario.object, scale=scenario.object_scale,
-                                  collision=object_collision_mode(scenario, category))
+    model = resolve_object(scenario.object, scale=scenario.object_scale)
+    sdf = model.write_drake_model(cache_dir() / "objects", collision=object_collision_mode(scenario, model.category))
     Parser(plant, "object").AddModels(str(sdf))
     apply_hand_collision_filters(hand, scene_graph)
     plant.Finalize()

@@ -118,7 +118,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
         simulator.AdvanceTo(ctx.get_time() + step)
         status = status_port.Eval(seq_ctx)
         mode = status.mode
-        if mode == Mode.PRE_LIFT and "pre_lift" not in marks or mode == Mode.LIFT and "pre_lift" not in marks:
+        if mode in (Mode.PRE_LIFT, Mode.LIFT) and "pre_lift" not in marks:
             marks["pre_lift"] = (ctx.get_time(), _X_PO(station, st_ctx))
             tactile = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
                        station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())

@@ -13,7 +13,7 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.framework import DiagramBuilder
 
-from adadex_drake.hand.model import AddShadowHand
+from adadex_drake.hand.model import AddShadowHand, HandModel
 from adadex_drake.hand.sdf import generate_hand_sdf
 from adadex_drake.hand.spec import NUM_PADS, HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import HandState
@@ -27,6 +27,14 @@ def kinematic_hand_sdf(spec: HandSpec) -> str:
                   generate_hand_sdf(spec), flags=re.S)
 
 
+def add_kinematic_hand(plant, spec: HandSpec) -> HandModel:
+    """Adds the hand (shapes only, no contact properties) and its root chain to `plant`."""
+    with tempfile.TemporaryDirectory(prefix="adadex_kin_") as tmp:
+        sdf = Path(tmp) / "hand_kinematic.sdf"
+        sdf.write_text(kinematic_hand_sdf(spec))
+        return AddShadowHand(plant, spec=spec, sdf_path=sdf)
+
+
 class PadKinematics:
     """Pad frames' world poses and translational Jacobians w.r.t. the 22 joints, at a hand state."""
 
@@ -34,10 +42,7 @@ class PadKinematics:
         self.spec = spec or shadow_hand_spec()
         builder = DiagramBuilder()
         plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
-        with tempfile.TemporaryDirectory(prefix="adadex_kin_") as tmp:
-            sdf = Path(tmp) / "hand_kinematic.sdf"
-            sdf.write_text(kinematic_hand_sdf(self.spec))
-            self.hand = AddShadowHand(plant, spec=self.spec, sdf_path=sdf)
+        self.hand = add_kinematic_hand(plant, self.spec)
         plant.Finalize()
         self.plant = plant
         self.context = plant.CreateDefaultContext()

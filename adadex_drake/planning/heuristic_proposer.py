@@ -16,7 +16,7 @@ Pre-shaping by size comes from the IK: wider objects open the fingers and thumb 
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.math import RotationMatrix
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.solvers import SnoptSolver
 
@@ -95,7 +95,7 @@ class HeuristicGraspProposer:
         kin = self.kin
         # Initial palm guess: above the grasp points, thumb-side knuckles over the near side.
         p0 = np.array([*(0.5 * (far + near))[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * R_WP.matrix()[:, 2]
-        s0 = HandState.from_pose(_pose(R_WP, p0), self.j_nominal)
+        s0 = HandState.from_pose(RigidTransform(R_WP, p0), self.j_nominal)
         kin.set_state(s0)
         ik = InverseKinematics(kin.plant, kin.context, with_joint_limits=True)
         prog = ik.get_mutable_prog()
@@ -118,9 +118,3 @@ class HeuristicGraspProposer:
             raise GraspProposalError(f"no thumb-opposition grasp reaches width {np.linalg.norm(far - near):.3f} m")
         kin.plant.SetPositions(kin.context, q)
         return kin.hand.get_hand_state(kin.context).clamped(kin.spec)
-
-
-def _pose(R, p):
-    from pydrake.math import RigidTransform
-
-    return RigidTransform(R, p)

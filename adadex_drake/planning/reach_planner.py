@@ -9,9 +9,7 @@ pre-grasp to the grasp is a straight palm motion, checked for clearance at waypo
 """
 
 
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -30,10 +28,10 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.solvers import SnoptSolver, Solve
 from pydrake.systems.framework import DiagramBuilder
 
-from adadex_drake.hand.model import AddShadowHand, hand_collision_geometries
+from adadex_drake.hand.model import hand_collision_geometries
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.planning.hand_kinematics import PadKinematics, kinematic_hand_sdf
+from adadex_drake.planning.hand_kinematics import PadKinematics, add_kinematic_hand
 from adadex_drake.planning.interpolation import interpolate
 
 
@@ -91,10 +89,8 @@ class ReachPlanner:
         self.kinematics = PadKinematics(self.spec)
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
-        with tempfile.TemporaryDirectory(prefix="adadex_plan_") as tmp:
-            sdf = Path(tmp) / "hand_plain.sdf"
-            sdf.write_text(kinematic_hand_sdf(self.spec))
-            self.hand = AddShadowHand(plant, spec=self.spec, sdf_path=sdf)
+        # Planning needs shapes and distances only: no hydroelastic meshes (they cost time to build).
+        self.hand = add_kinematic_hand(plant, self.spec)
         world = plant.world_body()
         plant.RegisterCollisionGeometry(world, RigidTransform(), _hull_shape(pts), "object_hull",
                                         ProximityProperties())

@@ -6,7 +6,7 @@ from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.state import STATE_DIM
-from adadex_drake.planning.heuristic_proposer import HeuristicConfig, HeuristicGraspProposer
+from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicConfig, HeuristicGraspProposer
 
 
 class HeuristicGraspProposerSystem(LeafSystem):
@@ -39,8 +39,6 @@ class HeuristicGraspProposerSystem(LeafSystem):
         xyz = self._cloud.Eval(context).xyzs().T
         key = hash(np.ascontiguousarray(xyz).tobytes())
         if key != self._cache_key:
-            from adadex_drake.planning.heuristic_proposer import GraspProposalError
-
             try:
                 self._cache_value = self._proposer.propose(xyz).to_vector()
                 self.last_error = ""
