@@ -1,11 +1,6 @@
 """One grasp episode: set up the scene from a seed, run the staged grasp, judge success.
 
-Success (the paper's criterion, made exact):
-  - lifted: at the end of the hold the object's centre has risen at least `min_rise_fraction` (80%) of the
-    commanded lift height above where it rested;
-  - held without slipping: from the start to the end of the 1 s hold after lift-off, the object's pose in
-    the palm frame moves by less than `max_slip` (2 cm) and turns by less than `max_slip_angle` (15 deg).
-Both must hold. The failure reason names the first that does not.
+Success is `adadex_drake.eval.success` (lifted 80% of the lift height, no slip in the palm during the hold).
 
 Optional stricter test (`push_test=True`, after the protocols of BODex / DexGraspBench): after the hold, a
 force of 1 g times the object's mass is applied at its centre of mass along +x, -x, +y, -y, +z, -z in
@@ -24,10 +19,11 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.systems.analysis import Simulator
 
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
+from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.sdf import PART_COLOURS
 from adadex_drake.hand.spec import shadow_hand_spec
-from adadex_drake.hand.state import HandState, quat_geodesic_angle
+from adadex_drake.hand.state import HandState
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import Mode
 from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
@@ -36,17 +32,6 @@ from adadex_drake.systems.tactile_mapper import map_tactile
 # Contact-id colours in MeshCat: grey for no contact, then the hand-part colours of the SDFormat visuals.
 PAD_COLOURS = {0: (0.75, 0.75, 0.75), **{k: PART_COLOURS[name][:3]
                                          for k, name in enumerate(shadow_hand_spec().pad_names(), start=1)}}
-
-
-@dataclass
-class SuccessCriteria:
-    min_rise_fraction: float = 0.8
-    max_slip: float = 0.02  # m
-    max_slip_angle: float = np.deg2rad(15.0)  # rad
-    push_duration: float = 0.5  # s per direction
-    push_rest: float = 0.2  # s between pushes
-    push_max_displacement: float = 0.05  # m
-    push_max_angle: float = np.deg2rad(15.0)  # rad
 
 
 @dataclass
@@ -141,21 +126,16 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     rise = float(X_WO.translation()[2] - X_WO0.translation()[2])
     slip, slip_angle = np.inf, np.inf
     if "hold" in marks:
-        X0, X1 = marks["hold"][1], _X_PO(station, st_ctx)
-        slip = float(np.linalg.norm(X1.translation() - X0.translation()))
-        q0, q1 = X0.rotation().ToQuaternion(), X1.rotation().ToQuaternion()
-        slip_angle = quat_geodesic_angle(q0.wxyz(), q1.wxyz())
+        slip, slip_angle = pose_change(marks["hold"][1], _X_PO(station, st_ctx))
     lift = scenario.sequencer.lift_height
     if status.mode == Mode.FAILED:
         reason = status.failure or (pipeline.proposer.last_error if hasattr(pipeline.proposer, "last_error") else "")
     elif status.mode != Mode.DONE:
         reason = f"timeout: still in {status.mode.name.lower()} at {ctx.get_time():.1f} s"
-    elif rise < criteria.min_rise_fraction * lift:
-        reason = f"object not lifted (rose {rise:.3f} m of {lift:.3f} m)"
-    elif slip > criteria.max_slip or slip_angle > criteria.max_slip_angle:
-        reason = f"object slipped in the hand during the hold ({slip * 100:.1f} cm, {np.rad2deg(slip_angle):.0f} deg)"
     else:
-        reason = push_test_reason(simulator, station, st_ctx, criteria) if push_test else ""
+        reason = lift_failure_reason(rise, lift, slip, slip_angle, criteria)
+        if not reason and push_test:
+            reason = push_test_reason(simulator, station, st_ctx, criteria)
     return EpisodeResult(success=not reason, reason=reason, timeline=list(status.timeline),
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
@@ -182,9 +162,7 @@ def push_test_reason(simulator: Simulator, station, st_ctx, criteria: SuccessCri
             t_end = ctx.get_time() + criteria.push_duration
             while ctx.get_time() < t_end - 1e-9:
                 simulator.AdvanceTo(ctx.get_time() + dt)
-                X = _X_PO(station, st_ctx)
-                moved = float(np.linalg.norm(X.translation() - X0.translation()))
-                turned = quat_geodesic_angle(X.rotation().ToQuaternion().wxyz(), X0.rotation().ToQuaternion().wxyz())
+                moved, turned = pose_change(X0, _X_PO(station, st_ctx))
                 if moved > criteria.push_max_displacement or turned > criteria.push_max_angle:
                     port.FixValue(st_ctx, [])
                     return (f"push test: the object gave way to a 1 g push along {'+' if sign > 0 else '-'}{name} "

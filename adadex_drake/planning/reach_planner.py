@@ -108,6 +108,7 @@ class ReachPlanner:
         self.plant_context = plant.GetMyMutableContextFromRoot(self.context)
         self._sg_context = scene_graph.GetMyContextFromRoot(self.context)
         self._snopt = SnoptSolver()
+        self._plans: dict[bytes, ReachPlan] = {}  # memo: the data engine plans each target twice (start + run)
 
     # ---- queries ------------------------------------------------------------------------------------
     def clearance(self, s: HandState) -> float:
@@ -147,7 +148,20 @@ class ReachPlanner:
         return self.hand.get_hand_state(self.plant_context)
 
     def plan(self, grasp: HandState) -> ReachPlan:
-        """A collision-free pre-grasp and approach for the grasp target `grasp` (world frame)."""
+        """A collision-free pre-grasp and approach for the grasp target `grasp` (world frame).
+
+        Plans are memoised per target (IK is deterministic for a given target, so this only saves time).
+        """
+        key = np.asarray(grasp.to_vector(), dtype=np.float64).tobytes()
+        if key in self._plans:
+            return self._plans[key]
+        plan = self._plan(grasp)
+        if len(self._plans) > 256:
+            self._plans.clear()
+        self._plans[key] = plan
+        return plan
+
+    def _plan(self, grasp: HandState) -> ReachPlan:
         cfg = self.config
         grasp_open = self.kinematics.squeeze_target(grasp, -cfg.open_distance)
         j_open = grasp_open.j

@@ -128,6 +128,7 @@ class GraspSequencer(LeafSystem):
         self._table_top_z = table_top_z
         self._kinematics = PadKinematics(self.spec)  # for the squeeze (closing) targets
         self._planner = None
+        self._planner_key = None
         self._target = self.DeclareVectorInputPort("target_grasp", STATE_DIM)
         self._measured = self.DeclareVectorInputPort("hand.state_estimated", STATE_DIM)
         self._cloud = self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
@@ -172,6 +173,20 @@ class GraspSequencer(LeafSystem):
 
     def _calc_status(self, context, output):
         output.set_value(copy.deepcopy(self._memory(context).status))
+
+    def planner_for_cloud(self, xyz_W: np.ndarray) -> ReachPlanner:
+        """The reach planner for an object cloud (N, 3), world frame; rebuilt only when the cloud changes.
+
+        Raises ValueError for a cloud with fewer than 4 finite points.
+        """
+        xyz_W = np.ascontiguousarray(xyz_W, dtype=np.float64)
+        if len(xyz_W) < 4 or not np.all(np.isfinite(xyz_W)):
+            raise ValueError(f"object point cloud has {len(xyz_W)} usable points")
+        key = hash(xyz_W.tobytes())
+        if self._planner is None or key != self._planner_key:
+            self._planner = ReachPlanner(xyz_W, self._table_top_z, config=self.config.reach, spec=self.spec)
+            self._planner_key = key
+        return self._planner
 
     # ---- updates ------------------------------------------------------------------------------------
     def _initialize(self, context, state):
@@ -231,11 +246,8 @@ class GraspSequencer(LeafSystem):
                 if not np.all(np.isfinite(target_vector)):
                     raise ValueError("no grasp target (the proposer found none)")
                 target = HandState.from_vector(target_vector).clamped(self.spec)
-                xyz = self._cloud.Eval(context).xyzs().T
-                if len(xyz) < 4 or not np.all(np.isfinite(xyz)):
-                    raise ValueError(f"object point cloud has {len(xyz)} usable points")
-                self._planner = ReachPlanner(xyz, self._table_top_z, config=cfg.reach, spec=self.spec)
-                self._start_queue(memory, t, start, self._grasp_segments(self._planner, start, target, memory))
+                planner = self.planner_for_cloud(self._cloud.Eval(context).xyzs().T)
+                self._start_queue(memory, t, start, self._grasp_segments(planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
         elif memory.segment is not None:

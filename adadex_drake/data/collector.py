@@ -1,0 +1,302 @@
+"""The data engine's job runner: plans shards, runs them in worker processes or on Ray, resumes.
+
+A shard is one object placement and `attempts_per_shard` attempts on it. Its seed is derived from the
+command's seed, the object name and the shard index only, and a shard builds its own station from that
+seed (placement, camera noise, candidates), so a shard's records do not depend on which worker ran it, in
+what order, or whether it ran in a process pool or on Ray.
+
+Candidates per shard, in order:
+  1. the heuristic proposer's grasp (one; a reliable success on most objects),
+  2. `synthesis_per_shard` grasps from the differentiable synthesizer (`adadex_drake.data.synthesis`),
+     the lowest-energy ones among `synthesis_pool` optimised candidates that pass its quality filter,
+  3. perturbations of the shard's successful grasps until `attempts_per_shard` (informative failures:
+     states near successes, the adaptation model's training signal). If nothing succeeded yet, the
+     perturbations are drawn around the base candidates.
+"""
+
+import dataclasses
+import os
+import platform
+import subprocess
+import sys
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from adadex_drake.data.candidates import PerturbationConfig, perturb, states_to_world
+from adadex_drake.data.executor import AttemptExecutor, AttemptRecord, Unreachable
+from adadex_drake.data.schema import FIELDS, NUM_HAND_POINTS, NUM_OBJECT_POINTS, SOURCES
+from adadex_drake.data.store import AttemptStore, shard_name
+from adadex_drake.hand.state import HandState
+from adadex_drake.data.synthesis import GraspSynthesizer, SynthesisConfig
+from adadex_drake.objects.registry import get_object, list_objects
+from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+from adadex_drake.scenario import Scenario
+from adadex_drake.systems.grasp_sequencer import SequencerConfig
+
+
+def collection_sequencer() -> SequencerConfig:
+    """Stage timings for data collection: the station episode's stages, shortened where nothing happens.
+
+    The hand starts at the pre-grasp (no reach); closing, settling, the 0.2 m lift and the hold keep the
+    physics that decides the label: the lift's smoothstep peaks at 0.5 m/s and ~3 m/s^2, a third of g on
+    top of gravity, so weak grasps fail as they would in a slower lift plus a push.
+    """
+    return SequencerConfig(min_reach_time=0.05, approach_time=0.3, close_time=0.4, settle_time=0.2,
+                           lift_time=0.6, hold_time=0.5)
+
+
+@dataclass
+class CollectConfig:
+    """What one shard does. Loaded from YAML with yaml_load_typed (see assets/collect/default.yaml)."""
+
+    attempts_per_shard: int = 20
+    heuristic_per_shard: int = 1
+    synthesis_per_shard: int = 9
+    synthesis_pool: int = 24  # candidates optimised per shard; the best pass the filter and are run
+    max_penetration: float = 0.005  # m, synthesized candidates deeper in the object are not run
+    max_contact_distance: float = 0.012  # m, mean pad-to-surface distance of the chosen pads
+    perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
+    synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)
+    sequencer: SequencerConfig = field(default_factory=collection_sequencer)
+
+    def validate(self):
+        if self.attempts_per_shard < 1:
+            raise ValueError("CollectConfig.attempts_per_shard must be >= 1")
+        if self.heuristic_per_shard + self.synthesis_per_shard > self.attempts_per_shard:
+            raise ValueError("CollectConfig: heuristic + synthesis candidates exceed attempts_per_shard")
+
+
+def load_collect_config(filename=None, data=None) -> CollectConfig:
+    cfg = CollectConfig()
+    if filename is not None or data is not None:
+        cfg = yaml_load_typed(schema=CollectConfig, filename=filename, data=data, defaults=cfg)
+    cfg.validate()
+    return cfg
+
+
+@dataclass
+class ShardTask:
+    """Everything a worker needs, as plain data (picklable, YAML for the configs)."""
+
+    store: str
+    object_name: str
+    shard_index: int
+    shard_seed: int
+    scenario_yaml: str
+    config_yaml: str
+    provenance: dict
+
+
+@dataclass
+class ShardSummary:
+    name: str
+    attempts: int
+    successes: int
+    unreachable: int
+    wall_time: float
+    skipped: bool = False
+
+
+def shard_seed(seed: int, object_name: str, shard_index: int) -> int:
+    """A 63-bit seed from (command seed, object, shard), independent of scheduling."""
+    ss = np.random.SeedSequence([seed, zlib.crc32(object_name.encode()), shard_index])
+    return int(ss.generate_state(2, np.uint32).astype(np.uint64).view(np.uint64)[0] >> np.uint64(1))
+
+
+def provenance(seed: int, argv=None) -> dict:
+    """Versions and git revision recorded with every shard."""
+    import pydrake
+    import torch
+    import zarr
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=os.path.dirname(__file__)).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        rev = "unknown"
+    return {"seed": seed, "command": " ".join(argv if argv is not None else sys.argv), "git_revision": rev,
+            "versions": {"python": platform.python_version(), "drake": getattr(pydrake, "__version__", "?"),
+                         "torch": torch.__version__, "numpy": np.__version__, "zarr": zarr.__version__}}
+
+
+# ---- one shard --------------------------------------------------------------------------------------
+def _rows(records: list[tuple[AttemptRecord, int, int, int]]) -> dict[str, np.ndarray]:
+    """Stacks (record, source, parent, attempt seed) into schema arrays."""
+    cols = {f: [] for f in FIELDS}
+    for r, source, parent, seed in records:
+        values = {
+            "object_cloud": r.object_cloud, "p_vt": r.p_vt, "contact_map": r.contact_map,
+            "hand_cloud": r.hand_cloud, "state": r.state, "target": r.target, "force": r.force,
+            "intensity": r.intensity, "in_contact": r.in_contact, "contact_points": r.contact_points,
+            "X_CO": r.X_CO_prelift, "success": r.success, "outcome": r.outcome, "object_rise": r.object_rise,
+            "slip": r.slip, "slip_angle": r.slip_angle, "sim_time": r.sim_time, "wall_time": r.wall_time,
+            "source": source, "parent": parent, "attempt_seed": seed}
+        for f in FIELDS:
+            cols[f].append(values[f])
+    out = {}
+    for f, (shape, dtype, _) in FIELDS.items():
+        out[f] = (np.asarray(cols[f], dtype=dtype).reshape(len(records), *shape) if records
+                  else np.zeros((0, *shape), dtype=dtype))
+    return out
+
+
+def _fit_points(cloud: np.ndarray, n: int) -> np.ndarray:
+    if len(cloud) == n:
+        return cloud
+    raise ValueError(f"cloud has {len(cloud)} points, the schema needs {n}")
+
+
+def run_shard(task: ShardTask) -> ShardSummary:
+    """Collects one shard and writes it atomically. Safe to call in any process."""
+    wall0 = time.perf_counter()
+    store = AttemptStore(task.store)
+    name = shard_name(task.object_name, task.shard_index)
+    if (store.shards_dir / name).exists():
+        return ShardSummary(name, 0, 0, 0, 0.0, skipped=True)
+    scenario = yaml_load_typed(schema=Scenario, data=task.scenario_yaml)
+    cfg = load_collect_config(data=task.config_yaml)
+    scenario.object = task.object_name
+    scenario.seed = task.shard_seed
+    scenario.point_cloud.seed = task.shard_seed % (2**31)
+    scenario.sequencer = cfg.sequencer
+    scenario.validate()
+    rng = np.random.default_rng(task.shard_seed)
+    executor = AttemptExecutor(scenario)
+    obs = executor.observe(rng)
+    entry = get_object(task.object_name)
+
+    records: list[tuple[AttemptRecord, int, int, int]] = []
+    unreachable: list[str] = []
+
+    def attempt(target, source: int, parent: int = -1) -> AttemptRecord | None:
+        seed = int(rng.integers(2**62))
+        try:
+            rec = executor.run(target)
+        except Unreachable as e:
+            unreachable.append(f"{list(SOURCES)[source]}: {e}")
+            return None
+        rec.object_cloud = _fit_points(rec.object_cloud, NUM_OBJECT_POINTS)
+        rec.hand_cloud = _fit_points(rec.hand_cloud, NUM_HAND_POINTS)
+        records.append((rec, source, parent, seed))
+        return rec
+
+    base_targets = []
+    for _ in range(cfg.heuristic_per_shard):
+        try:
+            g = HeuristicGraspProposer(table_top_z=scenario.table.top_z).propose(obs.xyz_W)
+            base_targets.append(g)
+            attempt(g, SOURCES["heuristic"])
+        except GraspProposalError as e:
+            unreachable.append(f"heuristic: {e}")
+    if cfg.synthesis_per_shard > 0:
+        model = executor.station.object_model
+        synth = GraspSynthesizer(config=cfg.synthesis).synthesize(
+            model.mesh, cfg.synthesis_pool, seed=int(rng.integers(2**31)), table_z=model.bottom_z)
+        ok = (synth.penetration <= cfg.max_penetration) & (synth.contact_distance <= cfg.max_contact_distance)
+        order = [i for i in np.argsort(synth.energy) if ok[i]][:cfg.synthesis_per_shard]
+        for g in states_to_world(synth.states[order], obs.X_WO):
+            base_targets.append(g)
+            attempt(g, SOURCES["synthesis"])
+    # Perturbations around successes (round robin), or around the base candidates if none succeeded.
+    guard = 0
+    while len(records) < cfg.attempts_per_shard and guard < 3 * cfg.attempts_per_shard:
+        guard += 1
+        successes = [i for i, (r, *_rest) in enumerate(records) if r.success]
+        if successes:
+            parent = successes[guard % len(successes)]
+            centre = HandState.from_vector(records[parent][0].target).expressed_in(obs.X_WC)
+        elif base_targets:
+            parent, centre = -1, base_targets[guard % len(base_targets)]
+        else:
+            break
+        attempt(perturb(centre, rng, cfg.perturbation), SOURCES["perturbation"], parent)
+
+    rows = _rows(records)
+    attrs = {
+        "object": task.object_name, "category": entry.category, "split": entry.split,
+        "contact": scenario.contact, "shard_index": task.shard_index, "shard_seed": task.shard_seed,
+        "num_unreachable": len(unreachable), "unreachable": unreachable,
+        "reasons": [r.reason for r, *_ in records], "timelines": [r.timeline for r, *_ in records],
+        "p_WC": obs.p_WC, "X_CO_rest": np.concatenate([obs.X_WO.translation() - obs.p_WC,
+                                                       obs.X_WO.rotation().ToQuaternion().wxyz()]),
+        "config": task.config_yaml, "scenario": task.scenario_yaml, "wall_time": time.perf_counter() - wall0,
+        **task.provenance,
+    }
+    store.write_shard(name, rows, attrs)
+    return ShardSummary(name, len(records), int(rows["success"].sum()), len(unreachable),
+                        time.perf_counter() - wall0)
+
+
+# ---- many shards ------------------------------------------------------------------------------------
+def plan_tasks(store_path: str, objects: list[str], attempts_per_object: int, seed: int, scenario: Scenario,
+               config: CollectConfig, prov: dict) -> list[ShardTask]:
+    shards = max(1, -(-attempts_per_object // config.attempts_per_shard))
+    scenario_yaml = yaml_dump_typed(scenario)
+    config_yaml = yaml_dump_typed(config)
+    return [ShardTask(store_path, obj, k, shard_seed(seed, obj, k), scenario_yaml, config_yaml, prov)
+            for k in range(shards) for obj in objects]
+
+
+def _worker_init():
+    # One thread per worker: the workers are the parallelism; BLAS/torch threads would oversubscribe.
+    import torch
+    torch.set_num_threads(1)
+
+
+def run_tasks(tasks: list[ShardTask], *, workers: int = 1, ray_address: str | None = None, progress=None):
+    """Runs the tasks, yielding ShardSummary as they finish. `progress(summary)` is called for each."""
+    if ray_address:
+        yield from _run_on_ray(tasks, ray_address)
+        return
+    if workers <= 1:
+        _worker_init()
+        for t in tasks:
+            yield run_shard(t)
+        return
+    # spawn, not fork: Drake, VTK and torch hold threads and GL state that do not survive a fork.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
+        futures = [pool.submit(run_shard, t) for t in tasks]
+        try:
+            for f in as_completed(futures):
+                yield f.result()
+        except KeyboardInterrupt:
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def _run_on_ray(tasks: list[ShardTask], address: str):
+    """The same `run_shard` as Ray tasks on an existing cluster (`address`), or a local one ("local").
+
+    The store path must be on a filesystem every Ray node sees (the shard is written by the worker)."""
+    import ray
+    if not ray.is_initialized():
+        if address == "local":
+            ray.init(include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(_ray_shard)
+    pending = [remote.remote(t) for t in tasks]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield ray.get(ref)
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref)
+        raise
+
+
+def _ray_shard(task: ShardTask) -> ShardSummary:
+    _worker_init()
+    return run_shard(task)
+
+
+def config_as_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,124 @@
+"""Adaptation pairs: each failed attempt's nearest successful attempt of the same object.
+
+Distance (paper Sec. 3.5), with theta the geodesic angle between the palm orientations:
+
+    d(s, s') = 10 * sqrt(||p - p'||^2 + theta(q, q')^2) + ||j - j'||        (metric "combined")
+
+and the supplementary ablations' "se3" (the first term) and "joints" (the second term), see
+`adadex_drake.hand.state.state_distance`.
+
+Frames: records are in each placement's perceived frame C, whose yaw relative to the object differs between
+placements, so states are compared in the true object frame O (X_CO at rest is stored per shard; the
+simulation knows it). The stored correction target is the success expressed in the *failure's* frame C:
+the adapter sees the failure's P_vt in C and must output Δs in C.
+
+Layout: STORE/pairs/<metric>/ arrays `fail` (P,) and `success` (P,) row indices into the store's
+`read_all()` order, `distance` (P,), and `correction` (P, 28) = s^f.correction_to(s^s in C_f), written
+atomically like shards; attrs record the shard list the rows refer to.
+"""
+
+import os
+import shutil
+import uuid
+
+import numpy as np
+import zarr
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.math import RigidTransform
+
+from adadex_drake.data.store import AttemptStore
+from adadex_drake.hand.state import CORRECTION_DIM, HandState
+
+METRICS = ("combined", "se3", "joints")
+
+
+def _X(pose7: np.ndarray) -> RigidTransform:
+    q = np.asarray(pose7[3:], dtype=float)
+    return RigidTransform(Quaternion(q / np.linalg.norm(q)), np.asarray(pose7[:3], dtype=float))
+
+
+def pairwise_distance(a: np.ndarray, b: np.ndarray, mode: str = "combined") -> np.ndarray:
+    """d between every state of a (A, 29) and b (B, 29), same frame -> (A, B). Vectorised state_distance."""
+    if mode not in METRICS:
+        raise ValueError(f"unknown pair metric {mode!r}; choose from {METRICS}")
+    dp2 = np.sum((a[:, None, :3] - b[None, :, :3]) ** 2, axis=-1)
+    qa = a[:, 3:7] / np.linalg.norm(a[:, 3:7], axis=1, keepdims=True)
+    qb = b[:, 3:7] / np.linalg.norm(b[:, 3:7], axis=1, keepdims=True)
+    dot = np.clip(np.abs(qa @ qb.T), 0.0, 1.0)
+    theta = 2.0 * np.arccos(dot)
+    se3 = 10.0 * np.sqrt(dp2 + theta**2)
+    joints = np.linalg.norm(a[:, None, 7:] - b[None, :, 7:], axis=-1)
+    return {"combined": se3 + joints, "se3": se3, "joints": joints}[mode]
+
+
+def build_pairs(rows: dict, meta: list[dict], shard_attrs: dict[str, dict], mode: str = "combined") -> dict:
+    """Nearest-success pairs for every failure with at least one success of the same object."""
+    states_O = np.empty_like(rows["state"])
+    X_CO = {name: _X(np.asarray(a["X_CO_rest"])) for name, a in shard_attrs.items()}
+    for i, m in enumerate(meta):
+        # s in C -> s in O: X_OC = X_CO^-1
+        states_O[i] = HandState.from_vector(rows["state"][i]).expressed_in(X_CO[m["shard"]].inverse()).to_vector()
+    objects = np.array([m["object"] for m in meta])
+    success = rows["success"].astype(bool)
+    fail_idx, succ_idx, dist, corr = [], [], [], []
+    for obj in np.unique(objects):
+        f = np.flatnonzero((objects == obj) & ~success)
+        s = np.flatnonzero((objects == obj) & success)
+        if len(f) == 0 or len(s) == 0:
+            continue
+        d = pairwise_distance(states_O[f], states_O[s], mode)
+        nearest = np.argmin(d, axis=1)
+        for k, fi in enumerate(f):
+            si = s[nearest[k]]
+            s_f = HandState.from_vector(rows["state"][fi])
+            # The success in the failure's frame C_f: X_CfO X_OCs.
+            X_CfCs = X_CO[meta[fi]["shard"]] @ X_CO[meta[si]["shard"]].inverse()
+            s_s = HandState.from_vector(rows["state"][si]).expressed_in(X_CfCs)
+            fail_idx.append(fi)
+            succ_idx.append(si)
+            dist.append(d[k, nearest[k]])
+            corr.append(s_f.correction_to(s_s))
+    return {"fail": np.asarray(fail_idx, dtype=np.int64), "success": np.asarray(succ_idx, dtype=np.int64),
+            "distance": np.asarray(dist, dtype=np.float64),
+            "correction": np.asarray(corr, dtype=np.float64).reshape(-1, CORRECTION_DIM)}
+
+
+def write_pairs(store: AttemptStore, mode: str = "combined") -> dict:
+    """Builds the pairs of `mode` over the whole store and writes STORE/pairs/<mode> atomically."""
+    shard_attrs = store.finished_shards(repair=False)
+    rows, meta = store.read_all(fields=["state", "success"])
+    pairs = build_pairs(rows, meta, shard_attrs, mode)
+    base = store.path / "pairs"
+    if not (base / "zarr.json").exists():
+        zarr.open_group(str(base), mode="w")
+    tmp = base / f".tmp-{mode}-{uuid.uuid4().hex[:8]}"
+    group = zarr.open_group(str(tmp), mode="w")
+    for name, a in pairs.items():
+        arr = group.create_array(name, shape=a.shape, dtype=a.dtype, chunks=tuple(max(1, s) for s in a.shape))
+        if a.size:
+            arr[...] = a
+    group.attrs.update({"metric": mode, "shards": sorted(shard_attrs), "num_pairs": int(len(pairs["fail"]))})
+    final = base / mode
+    old = None
+    if final.exists():
+        old = base / f".old-{mode}-{uuid.uuid4().hex[:8]}"
+        os.rename(final, old)
+    os.rename(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return pairs
+
+
+def read_pairs(store: AttemptStore, mode: str = "combined") -> dict:
+    path = store.path / "pairs" / mode
+    if not path.exists():
+        raise FileNotFoundError(f"{store.path} has no '{mode}' pairs; run "
+                                f"`python -m adadex_drake.collect pairs {store.path} --metric {mode}`")
+    group = zarr.open_group(str(path), mode="r")
+    shards = sorted(store.finished_shards(repair=False))
+    if list(group.attrs["shards"]) != shards:
+        raise ValueError(f"{path} was built for another shard set; rebuild it with `collect pairs`")
+    return {k: np.asarray(group[k][...]) for k in ("fail", "success", "distance", "correction")}
+
+
+__all__ = ["METRICS", "build_pairs", "pairwise_distance", "read_pairs", "write_pairs"]

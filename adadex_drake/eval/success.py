@@ -1,0 +1,45 @@
+"""The grasp success criterion, shared by episodes, the data engine and the evaluation.
+
+Success (the paper's criterion, made exact):
+  - lifted: at the end of the hold the object's centre has risen at least `min_rise_fraction` (80%) of the
+    commanded lift height above where it rested;
+  - held without slipping: from the start to the end of the hold after lift-off, the object's pose in the
+    palm frame moves by less than `max_slip` (2 cm) and turns by less than `max_slip_angle` (15 deg).
+Both must hold. The failure reason names the first that does not.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+from adadex_drake.hand.state import quat_geodesic_angle
+
+
+@dataclass
+class SuccessCriteria:
+    min_rise_fraction: float = 0.8
+    max_slip: float = 0.02  # m
+    max_slip_angle: float = float(np.deg2rad(15.0))  # rad
+    push_duration: float = 0.5  # s per direction
+    push_rest: float = 0.2  # s between pushes
+    push_max_displacement: float = 0.05  # m
+    push_max_angle: float = float(np.deg2rad(15.0))  # rad
+
+
+def pose_change(X0: RigidTransform, X1: RigidTransform) -> tuple[float, float]:
+    """(distance m, angle rad) between two poses of the same frame."""
+    moved = float(np.linalg.norm(X1.translation() - X0.translation()))
+    turned = quat_geodesic_angle(X0.rotation().ToQuaternion().wxyz(), X1.rotation().ToQuaternion().wxyz())
+    return moved, float(turned)
+
+
+def lift_failure_reason(rise: float, lift_height: float, slip: float, slip_angle: float,
+                        criteria: SuccessCriteria) -> str:
+    """"" if the lift succeeded, else why not. `rise` and `slip` in m, `slip_angle` in rad."""
+    if rise < criteria.min_rise_fraction * lift_height:
+        return f"object not lifted (rose {rise:.3f} m of {lift_height:.3f} m)"
+    if slip > criteria.max_slip or slip_angle > criteria.max_slip_angle:
+        return (f"object slipped in the hand during the hold ({slip * 100:.1f} cm, "
+                f"{np.rad2deg(slip_angle):.0f} deg)")
+    return ""
