@@ -1,0 +1,127 @@
+"""ContactMapModel h_psi1 (paper Sec. 3.3): object cloud -> per-point contact class.
+
+Input ``p_obj`` (B, N, 6): x y z (object frame O, m), r g b in [0, 1]. Output logits (B, N, 7) over the
+pad ids 0 none, 1 FF, 2 MF, 3 RF, 4 LF, 5 TH, 6 palm (2 classes, none / contact, with ``contact_ids=False``).
+Network: PointNet++ segmenter (SA levels + feature propagation) and a per-point MLP head.
+
+Loss: class-weighted cross-entropy (paper Eq. 4) against the contact map of a *successful* grasp
+(``batch["contact_map"]``, (B, N) int64; samples with ``batch["success"] == 0`` are left out when the key is
+present). Contact points are rare (a few % of the cloud), so classes are weighted:
+
+- by default w_0 = 1 for "no contact" and w_c = ``contact_weight`` (5) for every pad;
+- after `set_class_weights_from_counts(counts)` (per-class point counts over the training set), inverse
+  square-root frequency w_c ∝ 1 / sqrt(freq_c), scaled so that the frequency-weighted mean weight is 1
+  (classes never seen get the largest seen weight).
+
+The weights are a buffer (``stat_class_weights``), saved with the checkpoint.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from adadex_drake.hand.spec import HAND_ID
+from adadex_drake.models.common import (NUM_CLASSES, P_OBJ_COLUMNS, GraspModel, collapse_contact_ids,
+                                        register_model, sa_to_json)
+from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Segmenter
+
+__all__ = ["ContactMapModel", "inverse_sqrt_class_weights"]
+
+
+def inverse_sqrt_class_weights(counts: Sequence[float]) -> np.ndarray:
+    """Class weights w_c ∝ 1/sqrt(freq_c), normalised so that sum_c freq_c w_c = 1."""
+    counts = np.asarray(counts, dtype=float)
+    if counts.ndim != 1 or np.any(counts < 0) or counts.sum() <= 0:
+        raise ValueError(f"class counts must be non-negative with a positive sum, got {counts}")
+    freq = counts / counts.sum()
+    seen = freq > 0
+    w = np.zeros_like(freq)
+    w[seen] = 1.0 / np.sqrt(freq[seen])
+    w = w / float(np.sum(freq * w))
+    w[~seen] = w[seen].max()
+    return w
+
+
+@register_model
+class ContactMapModel(GraspModel):
+    """h_psi1: P_obj (B, N, 6) -> per-point logits (B, N, num_classes).
+
+    Args:
+      hand_id: the hand whose pads the classes name.
+      num_points: N of the training clouds (recorded and checked on load).
+      contact_ids: False for the "w/o contact ID" ablation: 2 classes (no contact, contact).
+      sa, global_widths, fp_widths, norm, coord_scale: PointNet++ segmenter settings (`PointNet2Segmenter`).
+      head_widths: hidden widths of the per-point head.
+      contact_weight: default loss weight of the pad classes (no contact weighs 1).
+    """
+
+    KIND = "contact_map"
+
+    def __init__(self, *, hand_id: str = HAND_ID, num_points: int = 1024, contact_ids: bool = True,
+                 sa=DEFAULT_SA, global_widths=DEFAULT_GLOBAL, fp_widths=((128, 128), (128, 64), (64, 64)),
+                 head_widths=(64,), norm: str = "batch", coord_scale: float = 0.1, contact_weight: float = 5.0):
+        config = dict(hand_id=hand_id, num_points=int(num_points), contact_ids=bool(contact_ids),
+                      sa=sa_to_json(sa), global_widths=list(global_widths),
+                      fp_widths=[list(w) for w in fp_widths], head_widths=list(head_widths), norm=norm,
+                      coord_scale=float(coord_scale), contact_weight=float(contact_weight))
+        super().__init__(config)
+        self.num_classes = NUM_CLASSES if contact_ids else 2
+        self.segmenter = PointNet2Segmenter(3, sa=sa, global_widths=global_widths, fp_widths=fp_widths,
+                                            norm=norm, coord_scale=coord_scale)
+        self.head = MLP(self.segmenter.out_channels, list(head_widths) + [self.num_classes], norm=norm,
+                        last_act=False)
+        w = torch.full((self.num_classes,), float(contact_weight))
+        w[0] = 1.0
+        self.register_buffer("stat_class_weights", w)
+
+    def feature_layout(self) -> dict[str, list[str]]:
+        return {"p_obj": list(P_OBJ_COLUMNS)}
+
+    def set_class_weights_from_counts(self, counts: Sequence[float]) -> None:
+        """Inverse-sqrt-frequency weights from per-class point counts (length num_classes)."""
+        w = inverse_sqrt_class_weights(counts)
+        if len(w) != self.num_classes:
+            raise ValueError(f"need {self.num_classes} class counts, got {len(w)}")
+        self.stat_class_weights.copy_(torch.as_tensor(w, dtype=torch.float32))
+
+    def forward(self, p_obj: torch.Tensor) -> torch.Tensor:
+        """p_obj (B, N, 6) -> logits (B, N, num_classes)."""
+        if p_obj.dim() != 3 or p_obj.shape[-1] != 6:
+            raise ValueError(f"p_obj must be (B, N, 6) [x y z r g b]; got {tuple(p_obj.shape)}")
+        return self.head(self.segmenter(p_obj[..., :3], p_obj[..., 3:6]))
+
+    @torch.no_grad()
+    def predict(self, p_obj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (labels (B, N) int64, probabilities (B, N, num_classes))."""
+        prob = self.forward(p_obj).softmax(-1)
+        return prob.argmax(-1), prob
+
+    def targets(self, contact_map: torch.Tensor) -> torch.Tensor:
+        k = contact_map.long()
+        return k if self.num_classes == NUM_CLASSES else collapse_contact_ids(k)
+
+    def loss(self, batch):
+        logits = self.forward(batch["p_obj"])
+        target = self.targets(batch["contact_map"])
+        # reduction="none" returns w[target] * nll per point; normalise by the weights like torch's mean.
+        ce = nn.functional.cross_entropy(logits.transpose(1, 2), target, weight=self.stat_class_weights,
+                                         reduction="none")  # (B, N)
+        loss = _weighted_ce(ce, self.stat_class_weights[target], batch.get("success"))
+        with torch.no_grad():
+            pred = logits.argmax(-1)
+            acc = (pred == target).float().mean()
+            contact = target > 0
+            recall = ((pred == target) & contact).float().sum() / contact.float().sum().clamp_min(1)
+        return loss, {"loss": float(loss.detach()), "accuracy": float(acc), "contact_recall": float(recall)}
+
+
+def _weighted_ce(ce_weighted: torch.Tensor, w: torch.Tensor, success: torch.Tensor | None) -> torch.Tensor:
+    """Normalise class-weighted per-point CE like torch's weighted mean, over successful samples only."""
+    if success is not None:
+        m = (success.to(w) > 0.5).to(w)[:, None].expand_as(w)
+        return (ce_weighted * m).sum() / (w * m).sum().clamp_min(1e-8)
+    return ce_weighted.sum() / w.sum()

@@ -1,0 +1,128 @@
+"""LeafSystem wrapper of the grasp adapter g_phi (paper Sec. 3.5): a new grasp target from a failed one."""
+
+import numpy as np
+import torch
+
+from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
+from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
+from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs
+from adadex_drake.systems.object_frame import content_digest, state_from_C, state_to_C
+from adadex_drake.tactile_config import TactileConfig
+
+__all__ = ["CORRECTION_TARGETS", "AdapterCorrector", "GraspAdapterSystem", "as_corrector"]
+
+CORRECTION_TARGETS = ("target", "state")
+
+
+class AdapterCorrector:
+    """A `Corrector` (see `adadex_drake.systems.grasp_refinement`) around a `GraspAdapter`.
+
+    The model is conditioned on (P_vt, measured state s^f) as in training; its sampled Δs (frame C) is
+    applied to the commanded grasp (``correction_target="target"``: the models are trained on corrections
+    between commanded grasps, `target_correction`) or to the measured state (``"state"``), clamped to the
+    joint limits. Sampling is seeded from ``seed`` and a digest of the inputs, so the same observation
+    always gives the same correction and different observations (iterations) different noise.
+    `last_correction` keeps the last Δs (28).
+    """
+
+    def __init__(self, model: torch.nn.Module, *, seed: int = 0, correction_target: str = "target",
+                 num_steps: int | None = None, spec: HandSpec | None = None):
+        if correction_target not in CORRECTION_TARGETS:
+            raise ValueError(f"correction_target must be one of {CORRECTION_TARGETS}, got {correction_target!r}")
+        self.model = model.eval()
+        self.seed = int(seed)
+        self.correction_target = correction_target
+        self.num_steps = num_steps
+        self.spec = spec or shadow_hand_spec()
+        self.last_correction = np.zeros(CORRECTION_DIM)
+
+    def sample_correction(self, p_vt_C: np.ndarray, state_C: HandState, *, key: int) -> np.ndarray:
+        """Δs (28) for P_vt (N, 13) and the measured state in C; ``key`` seeds the noise."""
+        g = torch.Generator().manual_seed(
+            content_digest(np.array([self.seed], dtype=np.int64), np.array([key], dtype=np.uint64)) >> 1)
+        delta = self.model.sample(torch.as_tensor(p_vt_C, dtype=torch.float32)[None],
+                                  torch.as_tensor(state_C.to_vector(), dtype=torch.float32)[None],
+                                  num_samples=1, num_steps=self.num_steps, generator=g)
+        delta = delta.reshape(-1).double().cpu().numpy()
+        if delta.shape != (CORRECTION_DIM,) or not np.all(np.isfinite(delta)):
+            raise ValueError(f"the adapter returned a bad correction (shape {delta.shape}, finite "
+                             f"{bool(np.all(np.isfinite(delta)))})")
+        return delta
+
+    def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
+                target_C: HandState) -> HandState:
+        """The next grasp target in C."""
+        key = content_digest(p_vt_C, state_C.to_vector(), target_C.to_vector())
+        delta = self.sample_correction(p_vt_C, state_C, key=key)
+        self.last_correction = delta
+        base = target_C if self.correction_target == "target" else state_C
+        return base.apply_correction(delta, self.spec)
+
+
+def as_corrector(corrector_or_model, *, seed: int = 0, correction_target: str = "target"):
+    """A Corrector as it is, an adapter model (``sample``) wrapped in `AdapterCorrector`."""
+    if hasattr(corrector_or_model, "propose"):
+        return corrector_or_model
+    if hasattr(corrector_or_model, "sample"):
+        return AdapterCorrector(corrector_or_model, seed=seed, correction_target=correction_target)
+    raise TypeError(f"{type(corrector_or_model).__name__} is neither a Corrector (propose(p_vt_C, hand_cloud_C, "
+                    "state_C, target_C)) nor an adapter model (sample)")
+
+
+class GraspAdapterSystem(VisuoTactileInputs):
+    """Proposes a corrected grasp target from the observation of a failing grasp.
+
+    Input ports: those of `VisuoTactileInputs` (object.point_cloud, tactile.in_contact, tactile.intensity,
+      tactile.contact_points_W, hand.point_cloud, hand.state_estimated), world frame, and
+      grasp.current_target: (29) the grasp being executed (the sequencer's target), world frame.
+    Output ports:
+      adapter.new_target: (29) the corrected target, world frame; NaN on malformed inputs or a model
+        failure (`last_error` says why).
+
+    Everything is computed in frame C (`visuo_tactile_in_C`, the training records' frame) and the result
+    converted back to W. Deterministic for the same context: the sampling seed is derived from ``seed``
+    and the inputs' contents (see `AdapterCorrector`); cached on them.
+    """
+
+    def __init__(self, model, mapping_radius: float = TactileConfig().mapping_radius, seed: int = 0,
+                 correction_target: str = "target"):
+        """
+        Args:
+          model: a `GraspAdapter` (eval mode is set here), or any `Corrector`.
+          mapping_radius: m, P_vt's mapping radius (the scenario's ``tactile.mapping_radius``).
+          seed: seed of the diffusion sampling.
+          correction_target: "target" (Δs applied to the current target) or "state" (to the measured state).
+        """
+        super().__init__(mapping_radius)
+        if correction_target not in CORRECTION_TARGETS:
+            raise ValueError(f"correction_target must be one of {CORRECTION_TARGETS}, got {correction_target!r}")
+        self.corrector = as_corrector(model, seed=seed, correction_target=correction_target)
+        self._current = self.DeclareVectorInputPort("grasp.current_target", STATE_DIM)
+        self._new_out = self.DeclareVectorOutputPort("adapter.new_target", STATE_DIM, self._calc_new_target)
+        self._cache_key = None
+        self._cache_value = np.full(STATE_DIM, np.nan)
+        self.last_error = ""
+
+    def get_current_target_input_port(self):
+        return self._current
+
+    def get_new_target_output_port(self):
+        return self._new_out
+
+    def _calc_new_target(self, context, output):
+        try:
+            cloud = self.read_object_cloud(context)
+            target_W = np.asarray(self._current.Eval(context), dtype=np.float64).copy()
+            key = self.input_digest(context, cloud, target_W)
+            if key != self._cache_key:
+                obs = self.observation(context, cloud)
+                target_C = state_to_C(target_W, obs.p_WC)
+                new_C = self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C)
+                new_W = state_from_C(new_C, obs.p_WC).to_vector()
+                self._cache_value, self._cache_key, self.last_error = new_W, key, ""
+            value = self._cache_value
+        except (ValueError, RuntimeError) as e:
+            self.last_error = f"GraspAdapterSystem: {e}"
+            self._cache_key = None
+            value = np.full(STATE_DIM, np.nan)
+        output.SetFromVector(value)

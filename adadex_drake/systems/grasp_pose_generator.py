@@ -1,0 +1,174 @@
+"""LeafSystem wrapper of the grasp pose generator h'_psi2 (paper Sec. 3.3): (cloud, contact map) -> s0.
+
+`GraspPoseGeneratorSystem` has the proposer contract of `HeuristicGraspProposerSystem` (an
+`object.point_cloud` input, a `target_grasp` output: 29, world frame, NaN when there is no grasp) plus the
+contact map input; `LearnedGraspProposer` is the diagram ContactMapGenerator -> GraspPoseGeneratorSystem
+with exactly the heuristic's ports, so `MakeGraspPipeline(..., proposer=LearnedGraspProposer(...))` takes
+it unchanged.
+"""
+
+import numpy as np
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.perception import PointCloud
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+
+from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
+from adadex_drake.hand.state import STATE_DIM
+from adadex_drake.systems.contact_map_generator import ContactMapGenerator
+from adadex_drake.systems.object_frame import (cloud_frame, cloud_to_C, content_digest, object_cloud_arrays,
+                                               state_from_C)
+from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
+
+__all__ = ["GraspPoseGeneratorSystem", "LearnedGraspProposer"]
+
+
+class GraspPoseGeneratorSystem(LeafSystem):
+    """Proposes the initial grasp s0 from the object cloud and its predicted contact map.
+
+    Input ports:
+      object.point_cloud: PointCloud (world frame, xyz + rgb).
+      contact_map.labels: AbstractValue numpy int (N,) pad ids per cloud point (`ContactMapGenerator`);
+        not read (may stay unconnected) by a model built with ``use_contact_map=False``.
+    Output ports:
+      target_grasp: s0 (29), WORLD frame: the first candidate. NaN when the model fails or the inputs
+        are bad; `last_error` then says why (the sequencer reports a NaN target as a planning failure).
+      grasp_candidates: AbstractValue numpy float64 (K, 29), all candidates, world frame ((0, 29) on
+        failure).
+
+    The model works in frame C (`adadex_drake.systems.object_frame`); its outputs are converted to W with
+    p_WC. With ``num_candidates == 1`` the output is the model's deterministic grasp (`forward`; a CVAE
+    decodes its prior mean). With ``num_candidates > 1`` (a CVAE only) K grasps are drawn by
+    `GraspPoseGenerator.sample` from a torch generator seeded with ``seed`` for every new cloud, so the
+    same cloud and seed give the same candidates. Results are cached on the inputs' contents.
+    """
+
+    def __init__(self, model: torch.nn.Module, *, num_candidates: int = 1, seed: int = 0,
+                 spec: HandSpec | None = None):
+        """
+        Args:
+          model: a `GraspPoseGenerator` (put in eval mode here).
+          num_candidates: K >= 1; K > 1 needs a stochastic model (``latent_dim > 0``).
+          seed: seed of the candidates' latent draws.
+          spec: hand whose joint limits clamp the output (default ShadowHand).
+        """
+        super().__init__()
+        if num_candidates < 1:
+            raise ValueError(f"GraspPoseGeneratorSystem: num_candidates must be >= 1, got {num_candidates}")
+        if num_candidates > 1 and not getattr(model, "latent_dim", 0):
+            raise ValueError("GraspPoseGeneratorSystem: num_candidates > 1 needs a stochastic pose generator "
+                             "(built with latent_dim > 0)")
+        self.model = model.eval()
+        self.num_candidates = int(num_candidates)
+        self.seed = int(seed)
+        self.spec = spec or shadow_hand_spec()
+        self._uses_map = bool(getattr(model, "num_map", 1))
+        self._cloud = self.DeclareAbstractInputPort("object.point_cloud",
+                                                    AbstractValue.Make(PointCloud(0, XYZ_RGB_FIELDS)))
+        self._labels = self.DeclareAbstractInputPort("contact_map.labels",
+                                                     AbstractValue.Make(np.zeros(0, dtype=np.int64)))
+        self._target_out = self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc_target)
+        self._candidates_out = self.DeclareAbstractOutputPort(
+            "grasp_candidates", lambda: AbstractValue.Make(np.zeros((0, STATE_DIM))), self._calc_candidates)
+        self._cache_key = None
+        self._cache_value = np.zeros((0, STATE_DIM))
+        self.last_error = ""
+
+    # ---- port getters -------------------------------------------------------------------------------
+    def get_point_cloud_input_port(self):
+        return self._cloud
+
+    def get_contact_map_input_port(self):
+        return self._labels
+
+    def get_target_output_port(self):
+        return self._target_out
+
+    def get_candidates_output_port(self):
+        return self._candidates_out
+
+    # ---- computation --------------------------------------------------------------------------------
+    def propose(self, xyz_W: np.ndarray, rgb: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+        """The candidates (K, 29) in W for a cloud (N, 3) in W, rgb (N, 3) and labels (N,). Raises on error."""
+        p_WC = cloud_frame(xyz_W)
+        p_obj = torch.as_tensor(np.concatenate([cloud_to_C(xyz_W, p_WC), rgb], axis=1), dtype=torch.float32)[None]
+        cmap = None
+        if self._uses_map:
+            labels = np.asarray(labels).reshape(-1)
+            if labels.shape[0] != xyz_W.shape[0]:
+                raise ValueError(f"the contact map has {labels.shape[0]} labels for {xyz_W.shape[0]} cloud points "
+                                 "(is contact_map.labels computed from the same cloud?)")
+            cmap = torch.as_tensor(labels.astype(np.int64))[None]
+        with torch.no_grad():
+            if self.num_candidates == 1:
+                s_C = self.model(p_obj, cmap)[:1]
+            else:
+                g = torch.Generator().manual_seed(self.seed)
+                s_C = self.model.sample(p_obj, cmap, self.num_candidates, generator=g)[0]
+        s_C = s_C.double().cpu().numpy()
+        if not np.all(np.isfinite(s_C)):
+            raise ValueError("the pose generator returned non-finite grasps")
+        return np.stack([state_from_C(s, p_WC).clamped(self.spec).to_vector() for s in s_C])
+
+    def _candidates(self, context) -> np.ndarray:
+        try:
+            xyz, rgb = object_cloud_arrays(self._cloud.Eval(context))
+        except ValueError as e:
+            self.last_error = f"GraspPoseGeneratorSystem: {e}"
+            self._cache_key = None
+            return np.zeros((0, STATE_DIM))
+        try:
+            labels = None
+            if self._uses_map:
+                if not self._labels.HasValue(context):
+                    raise ValueError("input port contact_map.labels is not connected")
+                labels = np.asarray(self._labels.Eval(context))
+            key = content_digest(xyz, rgb, labels if labels is not None else np.zeros(0))
+            if key != self._cache_key:
+                self._cache_value = self.propose(xyz, rgb, labels)
+                self._cache_key = key
+                self.last_error = ""
+        except (ValueError, RuntimeError) as e:  # torch raises RuntimeError
+            self.last_error = f"GraspPoseGeneratorSystem: {e}"
+            self._cache_key = None
+            return np.zeros((0, STATE_DIM))
+        return self._cache_value
+
+    def _calc_target(self, context, output):
+        c = self._candidates(context)
+        output.SetFromVector(c[0] if len(c) else np.full(STATE_DIM, np.nan))
+
+    def _calc_candidates(self, context, output):
+        output.set_value(self._candidates(context).copy())
+
+
+class LearnedGraspProposer(Diagram):
+    """The learned proposer: ContactMapGenerator -> GraspPoseGeneratorSystem, as one system.
+
+    Input ports:
+      object.point_cloud: PointCloud (world frame).
+    Output ports:
+      target_grasp: s0 (29), world frame, NaN when there is none (`last_error` says why).
+      grasp_candidates: AbstractValue numpy (K, 29), world frame.
+      contact_map.labels: AbstractValue numpy int64 (N,), the predicted contact map (for display).
+    """
+
+    def __init__(self, contact_map_model: torch.nn.Module, pose_model: torch.nn.Module, *,
+                 num_candidates: int = 1, seed: int = 0, spec: HandSpec | None = None):
+        super().__init__()
+        builder = DiagramBuilder()
+        self.contact_map = builder.AddNamedSystem("contact_map", ContactMapGenerator(contact_map_model))
+        self.pose_generator = builder.AddNamedSystem(
+            "pose_generator", GraspPoseGeneratorSystem(pose_model, num_candidates=num_candidates, seed=seed,
+                                                       spec=spec))
+        builder.ExportInput(self.contact_map.get_point_cloud_input_port(), "object.point_cloud")
+        builder.ConnectInput("object.point_cloud", self.pose_generator.get_point_cloud_input_port())
+        builder.Connect(self.contact_map.get_labels_output_port(), self.pose_generator.get_contact_map_input_port())
+        builder.ExportOutput(self.pose_generator.get_target_output_port(), "target_grasp")
+        builder.ExportOutput(self.pose_generator.get_candidates_output_port(), "grasp_candidates")
+        builder.ExportOutput(self.contact_map.get_labels_output_port(), "contact_map.labels")
+        builder.BuildInto(self)
+
+    @property
+    def last_error(self) -> str:
+        return self.pose_generator.last_error

@@ -1,0 +1,280 @@
+"""The closed loop of AdaDexGrasp (paper Sec. 3.6, "Closed-Loop Grasp Optimization") as a discrete system.
+
+At every pre-lift moment of the `GraspSequencer` the refinement judges the grasp and decides:
+
+    y_k = f_theta(P_vt^k, s_k)
+    y_k > tau  or  k == K   ->  LIFT
+    otherwise               ->  REGRASP at s_{k+1} = s_k (+) g_phi(P_vt^k, s_k),  k <- k + 1
+
+with tau = 0.5 and K = 5 corrections at most (the paper's supplementary). The judge and the corrector are
+small protocols (`Judge`, `Corrector`) so the baselines reuse this loop: the default wraps the learned
+classifier (`ClassifierJudge`) and adapter (`AdapterCorrector`); a "resample on failure" baseline passes a
+corrector that draws a fresh grasp, the "intuitive closed loop" one that moves the hand closer when a pad
+feels nothing.
+
+Timing. The refinement and the sequencer are two discrete systems with periodic unrestricted updates;
+Drake evaluates every unrestricted update of one time from the same pre-update state. With equal periods:
+
+    t0       sequencer: SETTLE -> PRE_LIFT               refinement: sees SETTLE, decision WAIT
+    t0 + h   sequencer: in PRE_LIFT, reads WAIT, waits   refinement: sees PRE_LIFT (new entry): judges,
+                                                                     decision := LIFT | REGRASP
+    t0 + 2h  sequencer: reads the decision, leaves       refinement: sees the same entry: holds it
+    t0 + 3h  sequencer: RELEASE (ignores the decision)   refinement: sees RELEASE: decision := WAIT
+
+A pre-lift *entry* is identified by the sequencer's status (number of re-grasps and of "pre_lift" stages
+in its timeline), not by guessing the update order, so the refinement judges exactly once per entry and a
+decision is never applied twice, for any ratio of the two periods. The decision is a zero-order-held
+state output (no direct feedthrough, so the sequencer <-> refinement loop is not algebraic).
+
+Frame. All models work in frame C (`adadex_drake.systems.object_frame`). C and P_vt are computed from the
+object cloud *at rest*, like the training records: with ``latch_cloud`` (default) the refinement keeps the
+cloud it reads while the sequencer is IDLE (the same cloud the grasp proposer reads) and uses it at every
+pre-lift; the decision's s_new is converted back to the world frame.
+"""
+
+# No `from __future__ import annotations` here: yaml_load_typed reads RefinementConfig's field types at
+# run time and does not resolve string annotations.
+import copy
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+
+from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
+from adadex_drake.systems.grasp_adapter_system import CORRECTION_TARGETS, as_corrector
+from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs, as_judge
+from adadex_drake.systems.grasp_sequencer import Decision, Mode, SequencerStatus
+from adadex_drake.systems.object_frame import state_from_C, state_to_C
+from adadex_drake.tactile_config import TactileConfig
+
+__all__ = ["Corrector", "GraspRefinement", "Judge", "RefinementConfig", "RefinementMemory", "prelift_entry"]
+
+
+@runtime_checkable
+class Judge(Protocol):
+    """Predicts whether the grasp now will hold when lifted. All arguments in frame C."""
+
+    def probability(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState) -> float:
+        """P_vt (N, 13) float32, hand cloud (M, 4) float32, measured state -> P(success) in [0, 1]."""
+        ...
+
+
+@runtime_checkable
+class Corrector(Protocol):
+    """Proposes the next grasp target after a predicted failure. All arguments and the result in frame C."""
+
+    def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
+                target_C: HandState) -> HandState:
+        """P_vt (N, 13), hand cloud (M, 4), measured state, current target -> new target (HandState or (29,))."""
+        ...
+
+
+@dataclass
+class RefinementConfig:
+    """Closed-loop settings (paper supplementary: tau_succ = 0.5, K = 5)."""
+
+    tau: float = 0.5  # lift when the predicted success probability exceeds this
+    max_iterations: int = 5  # K: corrections at most; the (K+1)-th judgement lifts whatever it says
+    period: float = 0.01  # s, update rate: the sequencer's 100 Hz, so a pre-lift waits 2 periods
+    # "target": the adapter's Δs corrects the commanded grasp (what the models are trained on); "state":
+    # it corrects the measured hand state.
+    correction_target: str = "target"
+    seed: int = 0  # seed of the adapter's sampling (each correction's noise is derived from it and its inputs)
+    latch_cloud: bool = True  # keep the object cloud read while the sequencer is IDLE (the cloud at rest)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming a bad field (yaml_load_typed bypasses __post_init__: call this)."""
+        if not 0.0 <= self.tau <= 1.0:
+            raise ValueError(f"RefinementConfig.tau must lie in [0, 1], got {self.tau}")
+        if self.max_iterations < 0:
+            raise ValueError(f"RefinementConfig.max_iterations must be >= 0, got {self.max_iterations}")
+        if not self.period > 0:
+            raise ValueError(f"RefinementConfig.period must be > 0, got {self.period}")
+        if self.correction_target not in CORRECTION_TARGETS:
+            raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
+                             f"got {self.correction_target!r}")
+
+
+@dataclass
+class RefinementMemory:
+    """The refinement's abstract state."""
+
+    judged_entry: tuple | None = None  # the pre-lift entry last judged (see `prelift_entry`)
+    iteration: int = 0  # k: corrections made so far
+    probabilities: list = field(default_factory=list)  # y_0, y_1, ...
+    corrections: list = field(default_factory=list)  # (28,) Δs of the commanded grasp, in C, per re-grasp
+    log: list = field(default_factory=list)  # one dict per judgement
+    cloud: tuple | None = None  # latched (xyz_W (N, 3), rgb (N, 3))
+
+
+def prelift_entry(status: SequencerStatus) -> tuple:
+    """Identifies one stay of the sequencer in PRE_LIFT: (re-grasps so far, pre-lift stages in the timeline)."""
+    entries = sum(1 for name, *_ in status.timeline if name == Mode.PRE_LIFT.name.lower())
+    return (int(status.regrasps), entries)
+
+
+def _decision_vector(code: Decision, s_new_W: np.ndarray | None = None) -> np.ndarray:
+    d = np.full(1 + STATE_DIM, np.nan)
+    d[0] = float(code)
+    if s_new_W is not None:
+        d[1:] = s_new_W
+    return d
+
+
+def _as_state(s) -> HandState:
+    return s if isinstance(s, HandState) else HandState.from_vector(np.asarray(s, dtype=np.float64))
+
+
+class GraspRefinement(VisuoTactileInputs):
+    """Judges each pre-lift grasp and lifts or re-grasps, K times at most.
+
+    Input ports:
+      sequencer.mode: (1) the sequencer's Mode as a float.
+      sequencer.status: AbstractValue SequencerStatus (its ``target``: the grasp being executed, world;
+        ``regrasps`` and ``timeline`` identify each pre-lift entry).
+      object.point_cloud, tactile.in_contact, tactile.intensity, tactile.contact_points_W, hand.point_cloud,
+        hand.state_estimated: the visuo-tactile observation, world frame (`VisuoTactileInputs`).
+    Output ports (zero-order held, updated every ``config.period``):
+      decision: (30) [code, s_new (29, world)] for the sequencer's ``decision`` input: code 0 wait, 1 lift,
+        2 re-grasp at s_new (NaN unless re-grasping). WAIT whenever the sequencer is not in PRE_LIFT.
+      refinement.iteration: (1) k, corrections made so far (0 .. K).
+      refinement.probabilities: AbstractValue list of y_k (floats), one per judgement.
+      refinement.corrections: AbstractValue list of (28,) Δs per re-grasp: the change of the commanded
+        grasp in C (``target_C.correction_to(new_target_C)``; what the adapter sampled, up to clamping).
+      refinement.log: AbstractValue list of dicts, one per judgement: time, iteration k, y, action ("lift" |
+        "regrasp"), reason, and new_target_W / correction (re-grasps) or error (a failed judgement or
+        correction, which lifts: the loop falls back to the open-loop grasp rather than stopping).
+    """
+
+    def __init__(self, classifier, adapter, config: RefinementConfig | None = None, *,
+                 mapping_radius: float = TactileConfig().mapping_radius):
+        """
+        Args:
+          classifier: a `Judge`, or a `GraspClassifier` (wrapped in `ClassifierJudge`).
+          adapter: a `Corrector`, or a `GraspAdapter` (wrapped in `AdapterCorrector` with the config's seed and
+            correction_target).
+          config: thresholds and rate (default `RefinementConfig()`), validated here.
+          mapping_radius: m, P_vt's mapping radius: the scenario's ``tactile.mapping_radius`` (the data's).
+        """
+        super().__init__(mapping_radius)
+        self.config = config or RefinementConfig()
+        self.config.validate()
+        self.judge = as_judge(classifier)
+        self.corrector = as_corrector(adapter, seed=self.config.seed,
+                                      correction_target=self.config.correction_target)
+        self.last_error = ""
+        self._mode = self.DeclareVectorInputPort("sequencer.mode", 1)
+        self._status = self.DeclareAbstractInputPort("sequencer.status", AbstractValue.Make(SequencerStatus()))
+        self._decision_index = self.DeclareDiscreteState(_decision_vector(Decision.WAIT))
+        self._iteration_index = self.DeclareDiscreteState(np.zeros(1))
+        self._memory_index = self.DeclareAbstractState(AbstractValue.Make(RefinementMemory()))
+        self._decision_out = self.DeclareStateOutputPort("decision", self._decision_index)
+        self._iteration_out = self.DeclareStateOutputPort("refinement.iteration", self._iteration_index)
+        memory_only = {self.abstract_state_ticket(self._memory_index)}
+        self._probabilities_out = self.DeclareAbstractOutputPort(
+            "refinement.probabilities", lambda: AbstractValue.Make([]),
+            lambda context, out: out.set_value(list(self._memory(context).probabilities)), memory_only)
+        self._corrections_out = self.DeclareAbstractOutputPort(
+            "refinement.corrections", lambda: AbstractValue.Make([]),
+            lambda context, out: out.set_value([c.copy() for c in self._memory(context).corrections]),
+            memory_only)
+        self._log_out = self.DeclareAbstractOutputPort(
+            "refinement.log", lambda: AbstractValue.Make([]),
+            lambda context, out: out.set_value(copy.deepcopy(self._memory(context).log)), memory_only)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.config.period, 0.0, self._update)
+
+    # ---- port getters -------------------------------------------------------------------------------
+    def get_mode_input_port(self):
+        return self._mode
+
+    def get_status_input_port(self):
+        return self._status
+
+    def get_decision_output_port(self):
+        return self._decision_out
+
+    def get_iteration_output_port(self):
+        return self._iteration_out
+
+    def get_probabilities_output_port(self):
+        return self._probabilities_out
+
+    def get_corrections_output_port(self):
+        return self._corrections_out
+
+    def get_log_output_port(self):
+        return self._log_out
+
+    # ---- update -------------------------------------------------------------------------------------
+    def _memory(self, context) -> RefinementMemory:
+        return context.get_abstract_state(self._memory_index).get_value()
+
+    def _update(self, context, state):
+        memory: RefinementMemory = copy.deepcopy(self._memory(context))
+        decision = context.get_discrete_state(self._decision_index).get_value().copy()
+        mode = Mode(int(round(self._mode.Eval(context)[0])))
+        if self.config.latch_cloud and memory.cloud is None and mode == Mode.IDLE:
+            try:
+                memory.cloud = self.read_object_cloud(context)
+            except ValueError as e:  # tried again at the pre-lift moment, with the cloud then
+                self.last_error = f"GraspRefinement: no object cloud to latch: {e}"
+        if mode == Mode.PRE_LIFT:
+            if not self._status.HasValue(context):
+                raise RuntimeError("GraspRefinement: input port sequencer.status is not connected")
+            status = self._status.Eval(context)
+            entry = prelift_entry(status)
+            if entry != memory.judged_entry:
+                memory.judged_entry = entry
+                decision = self._judge(context, status, memory)
+        else:
+            decision = _decision_vector(Decision.WAIT)
+        state.get_mutable_discrete_state(self._decision_index).SetFromVector(decision)
+        state.get_mutable_discrete_state(self._iteration_index).SetFromVector([float(memory.iteration)])
+        state.get_mutable_abstract_state(self._memory_index).set_value(memory)
+
+    def _judge(self, context, status: SequencerStatus, memory: RefinementMemory) -> np.ndarray:
+        """One closed-loop step at a new pre-lift entry: logs it, updates ``memory``, returns the decision."""
+        cfg = self.config
+        k = memory.iteration
+        entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan")}
+        memory.log.append(entry)
+
+        def lift(reason: str, error: str = "") -> np.ndarray:
+            entry.update(action="lift", reason=reason)
+            if error:
+                entry["error"] = error
+                self.last_error = f"GraspRefinement: {error}"
+            return _decision_vector(Decision.LIFT)
+
+        try:
+            cloud = memory.cloud if memory.cloud is not None else self.read_object_cloud(context)
+            obs = self.observation(context, cloud)
+            y = float(self.judge.probability(obs.p_vt, obs.hand_cloud, obs.state))
+            if not 0.0 <= y <= 1.0:
+                raise ValueError(f"the judge returned {y}, not a probability")
+        except (ValueError, RuntimeError) as e:
+            return lift("cannot judge the grasp: lifting it as it is", f"judge: {e}")
+        entry["y"] = y
+        memory.probabilities.append(y)
+        if y > cfg.tau:
+            return lift(f"predicted success {y:.3f} > tau {cfg.tau}")
+        if k >= cfg.max_iterations:
+            return lift(f"predicted success {y:.3f} <= tau {cfg.tau} after K = {cfg.max_iterations} corrections")
+        try:
+            target_C = state_to_C(status.target if status.target is not None
+                                  else state_from_C(obs.state, obs.p_WC), obs.p_WC)
+            new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C))
+            new_W = state_from_C(new_C, obs.p_WC).to_vector()
+            delta = target_C.correction_to(new_C)
+        except (ValueError, RuntimeError) as e:
+            return lift("cannot correct the grasp: lifting it as it is", f"corrector: {e}")
+        assert delta.shape == (CORRECTION_DIM,)
+        memory.corrections.append(delta)
+        memory.iteration = k + 1
+        entry.update(action="regrasp", reason=f"predicted success {y:.3f} <= tau {cfg.tau}",
+                     new_target_W=new_W, correction=delta)
+        return _decision_vector(Decision.REGRASP, new_W)

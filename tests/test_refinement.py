@@ -1,0 +1,628 @@
+"""The learned-model systems and the closed-loop refinement, tested in small diagrams.
+
+- Frame C helpers (`systems/object_frame.py`).
+- ContactMapGenerator, GraspPoseGeneratorSystem, GraspClassifierSystem, GraspAdapterSystem with tiny,
+  randomly initialised models (ports, shapes, frames, caching, bad inputs -> NaN + last_error).
+- GraspRefinement against a scripted sequencer (a LeafSystem with the GraspSequencer's decision contract)
+  with deterministic judges / correctors, and once against the real GraspSequencer (kinematic: the
+  measured state is the commanded one, no physics).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.perception import PointCloud
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource, LogVectorOutput
+
+from adadex_drake.hand.spec import shadow_hand_spec
+from adadex_drake.hand.state import STATE_DIM, HandState
+from adadex_drake.models.adapter import GraspAdapter
+from adadex_drake.models.classifier import GraspClassifier
+from adadex_drake.models.contact_map import ContactMapModel
+from adadex_drake.models.pose_generator import GraspPoseGenerator
+from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
+from adadex_drake.systems.contact_map_generator import ContactMapGenerator
+from adadex_drake.systems.grasp_adapter_system import AdapterCorrector, GraspAdapterSystem
+from adadex_drake.systems.grasp_classifier_system import GraspClassifierSystem
+from adadex_drake.systems.grasp_pose_generator import GraspPoseGeneratorSystem, LearnedGraspProposer
+from adadex_drake.systems.grasp_refinement import (Corrector, GraspRefinement, Judge, RefinementConfig,
+                                                   prelift_entry)
+from adadex_drake.systems.grasp_sequencer import Decision, GraspSequencer, Mode, SequencerConfig, SequencerStatus
+from adadex_drake.systems.object_frame import (cloud_frame, contact_points_to_C, hand_cloud_to_C, state_from_C,
+                                               state_to_C, visuo_tactile_in_C)
+from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
+from adadex_drake.systems.tactile_mapper import map_tactile
+
+torch.set_num_threads(1)
+
+N, M = 128, 64
+SA = ((32, 0.03, 8, (16, 16)), (8, 0.08, 8, (32, 32)))
+HAND_SA = ((16, 0.05, 8, (16, 16)), (8, 0.1, 8, (32, 32)))
+GLOBAL = (32, 64)
+SPEC = shadow_hand_spec()
+RADIUS = 0.012
+P_OBJECT_W = np.array([0.05, -0.03, 0.05])  # box centre, 6 x 6 x 10 cm standing on a table at z = 0
+
+
+def tiny_contact_map():
+    torch.manual_seed(0)
+    return ContactMapModel(num_points=N, sa=SA, global_widths=GLOBAL, fp_widths=((32,), (32,), (32,)),
+                           head_widths=(32,))
+
+
+def tiny_pose_generator(**kw):
+    torch.manual_seed(1)
+    return GraspPoseGenerator(num_points=N, sa=SA, global_widths=GLOBAL, head_widths=(64, 64), **kw)
+
+
+def tiny_classifier():
+    torch.manual_seed(2)
+    return GraspClassifier(num_points=N, hand_points=M, obj_sa=SA, hand_sa=HAND_SA, global_widths=GLOBAL,
+                           d_model=32, heads=2, state_widths=(32,), head_widths=(64,))
+
+
+def tiny_adapter():
+    torch.manual_seed(3)
+    return GraspAdapter(num_points=N, sa=SA, global_widths=GLOBAL, state_widths=(32,), cond_dim=64, hidden=64,
+                        num_blocks=2, time_dim=16, num_inference_steps=3)
+
+
+def box_cloud(n: int = N, seed: int = 0, centre=P_OBJECT_W, size=(0.06, 0.06, 0.10)):
+    """(xyz_W (n, 3), rgb (n, 3)) on the surface of a box (its bottom face lies on the table)."""
+    rng = np.random.default_rng(seed)
+    size = np.asarray(size)
+    pts = rng.uniform(-0.5, 0.5, (n, 3)) * size
+    axis = rng.choice(3, n, p=[0.4, 0.4, 0.2])
+    pts[np.arange(n), axis] = np.where(axis == 2, 0.5, rng.choice([-0.5, 0.5], n)) * size[axis]
+    rgb = np.round(rng.uniform(0.2, 0.8, (n, 3)) * 255) / 255  # exactly representable as uint8
+    xyz = pts + np.asarray(centre)
+    return point_cloud_to_numpy(numpy_to_point_cloud(xyz, rgb))  # float32 round trip, as the station's
+
+
+def touch(xyz_W):
+    """Tactile vectors with FF and TH touching two cloud points; the other pads' points are junk."""
+    in_contact = np.array([1, 0, 0, 0, 1, 0], dtype=float)
+    intensity = np.array([0.3, 0, 0, 0, 0.6, 0])
+    points = np.full((6, 3), 7.0)  # inactive pads: must be ignored
+    points[0], points[4] = xyz_W[3] + 0.002, xyz_W[10] - 0.001
+    return in_contact, intensity, points.reshape(-1)
+
+
+def hand_cloud(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return np.c_[P_OBJECT_W + rng.normal(scale=0.05, size=(M, 3)), rng.integers(1, 7, M)].astype(np.float32)
+
+
+def measured_state():
+    return HandState(P_OBJECT_W + [0.0, 0.0, 0.12], [0.5, 0.5, -0.5, 0.5], np.full(22, 0.3)).clamped()
+
+
+def assert_valid_state(s: np.ndarray):
+    assert s.shape == (STATE_DIM,) and np.all(np.isfinite(s))
+    assert abs(np.linalg.norm(s[3:7]) - 1.0) < 1e-9
+    assert np.all(s[7:] >= SPEC.lower_limits() - 1e-12) and np.all(s[7:] <= SPEC.upper_limits() + 1e-12)
+
+
+def fix_visuo_tactile(system, context, xyz, rgb, *, state=None, hand=None):
+    in_contact, intensity, points = touch(xyz)
+    system.get_point_cloud_input_port().FixValue(context, numpy_to_point_cloud(xyz, rgb))
+    system.get_in_contact_input_port().FixValue(context, in_contact)
+    system.get_intensity_input_port().FixValue(context, intensity)
+    system.get_contact_points_input_port().FixValue(context, points)
+    system.get_hand_point_cloud_input_port().FixValue(context, AbstractValue.Make(
+        hand_cloud() if hand is None else hand))
+    system.get_measured_state_input_port().FixValue(context, (state or measured_state()).to_vector())
+
+
+# ---- frame C --------------------------------------------------------------------------------------------
+def test_frame_c_is_the_cloud_centroid_with_world_axes():
+    xyz, _ = box_cloud()
+    p_WC = cloud_frame(xyz)
+    np.testing.assert_allclose(p_WC, xyz.mean(axis=0))
+    s = measured_state()
+    s_C = state_to_C(s, p_WC)
+    np.testing.assert_allclose(s_C.p, s.p - p_WC, atol=1e-12)
+    np.testing.assert_allclose(s_C.q, s.q, atol=1e-12)
+    np.testing.assert_allclose(state_from_C(s_C.to_vector(), p_WC).to_vector(), s.to_vector(), atol=1e-12)
+    in_contact, _, points = touch(xyz)
+    pts_C = contact_points_to_C(points, in_contact, p_WC)
+    assert np.all(np.isnan(pts_C[[1, 2, 3, 5]])) and np.allclose(pts_C[0], points[:3] - p_WC)
+    h = hand_cloud()
+    np.testing.assert_allclose(hand_cloud_to_C(h, p_WC)[:, :3], h[:, :3] - p_WC, atol=1e-6)
+    with pytest.raises(ValueError, match="non-empty"):
+        cloud_frame(np.zeros((0, 3)))
+
+
+# ---- contact map and pose generator ---------------------------------------------------------------------
+def test_contact_map_generator_runs_the_model_in_frame_c_and_caches():
+    model = tiny_contact_map()
+    cmap = ContactMapGenerator(model)
+    ctx = cmap.CreateDefaultContext()
+    xyz, rgb = box_cloud()
+    cmap.get_point_cloud_input_port().FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    labels = cmap.GetOutputPort("contact_map.labels").Eval(ctx)
+    probs = cmap.GetOutputPort("contact_map.probabilities").Eval(ctx)
+    assert labels.shape == (N,) and labels.dtype == np.int64 and labels.min() >= 0 and labels.max() <= 6
+    assert probs.shape == (N, 7)
+    np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(labels, probs.argmax(axis=1))
+    with torch.no_grad():
+        p_obj = torch.as_tensor(np.c_[xyz - xyz.mean(axis=0), rgb], dtype=torch.float32)[None]
+        _, expected = model.predict(p_obj)
+    np.testing.assert_allclose(probs, expected[0].numpy(), atol=1e-6)
+    cmap.GetOutputPort("contact_map.labels").Eval(ctx)
+    assert cmap.num_evaluations == 1  # both outputs, twice: one forward pass
+
+    cmap.get_point_cloud_input_port().FixValue(ctx, PointCloud(0))
+    with pytest.raises(ValueError, match="ContactMapGenerator: the object point cloud has 0 points"):
+        cmap.GetOutputPort("contact_map.labels").Eval(ctx)
+
+
+def test_pose_generator_outputs_a_valid_world_frame_grasp():
+    model = tiny_pose_generator()
+    diagram = LearnedGraspProposer(tiny_contact_map(), model)  # the heuristic proposer's ports
+    cmap = diagram.contact_map
+    ctx = diagram.CreateDefaultContext()
+    xyz, rgb = box_cloud()
+    diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    s_W = diagram.GetOutputPort("target_grasp").Eval(ctx).copy()
+    assert_valid_state(s_W)
+    assert diagram.GetOutputPort("grasp_candidates").Eval(ctx).shape == (1, STATE_DIM)
+    # C -> W: the model's own output on the centred cloud, moved by p_WC.
+    p_WC = xyz.mean(axis=0)
+    labels = cmap.get_labels_output_port().Eval(cmap.GetMyContextFromRoot(ctx))
+    with torch.no_grad():
+        s_C = model(torch.as_tensor(np.c_[xyz - p_WC, rgb], dtype=torch.float32)[None],
+                    torch.as_tensor(labels)[None])[0].double().numpy()
+    np.testing.assert_allclose(s_W[:3], s_C[:3] + p_WC, atol=1e-6)
+    np.testing.assert_allclose(s_W[7:], s_C[7:], atol=1e-6)
+    # Moving the object moves the grasp with it (the models see the same cloud in C).
+    shift = np.array([0.1, -0.2, 0.0])
+    xyz2, rgb2 = point_cloud_to_numpy(numpy_to_point_cloud(xyz + shift, rgb))
+    diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz2, rgb2))
+    s2 = diagram.GetOutputPort("target_grasp").Eval(ctx)
+    np.testing.assert_allclose(s2[:3], s_W[:3] + shift, atol=2e-5)
+    np.testing.assert_allclose(s2[3:], s_W[3:], atol=1e-4)
+
+
+def test_pose_generator_candidates_are_seeded():
+    def candidates(seed):
+        diagram = LearnedGraspProposer(tiny_contact_map(), model, num_candidates=4, seed=seed)
+        ctx = diagram.CreateDefaultContext()
+        diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(*box_cloud()))
+        c = diagram.GetOutputPort("grasp_candidates").Eval(ctx).copy()
+        np.testing.assert_array_equal(diagram.GetOutputPort("target_grasp").Eval(ctx), c[0])
+        return c
+
+    model = tiny_pose_generator(latent_dim=4)
+    a, b, c = candidates(0), candidates(0), candidates(1)
+    assert a.shape == (4, STATE_DIM)
+    for s in a:
+        assert_valid_state(s)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    with pytest.raises(ValueError, match="stochastic"):
+        GraspPoseGeneratorSystem(tiny_pose_generator(), num_candidates=3)
+
+
+def test_pose_generator_bad_cloud_gives_nan_and_a_reason():
+    diagram = gen = LearnedGraspProposer(tiny_contact_map(), tiny_pose_generator())
+    ctx = diagram.CreateDefaultContext()
+    diagram.GetInputPort("object.point_cloud").FixValue(ctx, PointCloud(0))
+    assert np.all(np.isnan(diagram.GetOutputPort("target_grasp").Eval(ctx)))
+    assert "0 points" in gen.last_error
+    assert diagram.GetOutputPort("grasp_candidates").Eval(ctx).shape == (0, STATE_DIM)
+    xyz, rgb = box_cloud()
+    xyz[5] = np.nan
+    diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    assert np.all(np.isnan(diagram.GetOutputPort("target_grasp").Eval(ctx)))
+    assert "non-finite" in gen.last_error
+    # A contact map of another cloud.
+    solo = GraspPoseGeneratorSystem(tiny_pose_generator())
+    c = solo.CreateDefaultContext()
+    solo.get_point_cloud_input_port().FixValue(c, numpy_to_point_cloud(*box_cloud()))
+    solo.get_contact_map_input_port().FixValue(c, AbstractValue.Make(np.zeros(5, dtype=np.int64)))
+    assert np.all(np.isnan(solo.get_target_output_port().Eval(c))) and "5 labels" in solo.last_error
+    # Recovers on a good cloud.
+    diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(*box_cloud()))
+    assert_valid_state(diagram.GetOutputPort("target_grasp").Eval(ctx))
+    assert gen.last_error == ""
+
+
+# ---- classifier and adapter systems ----------------------------------------------------------------------
+class RecordingJudge:
+    """Returns a fixed probability (or one per call from a list) and records what it saw."""
+
+    def __init__(self, y=0.9):
+        self.y = y
+        self.calls = []
+
+    def probability(self, p_vt_C, hand_cloud_C, state_C):
+        self.calls.append((p_vt_C.copy(), hand_cloud_C.copy(), state_C))
+        y = self.y
+        return y[min(len(self.calls), len(y)) - 1] if isinstance(y, (list, tuple)) else y
+
+
+class ShiftCorrector:
+    """Moves the current target by a fixed step in C (and records the calls)."""
+
+    def __init__(self, step=(0.0, 0.0, 0.005)):
+        self.step = np.asarray(step)
+        self.calls = []
+
+    def propose(self, p_vt_C, hand_cloud_C, state_C, target_C):
+        self.calls.append((state_C, target_C))
+        return HandState(target_C.p + self.step, target_C.q, target_C.j)
+
+
+def test_judge_and_corrector_fixtures_satisfy_the_protocols():
+    assert isinstance(RecordingJudge(), Judge) and isinstance(ShiftCorrector(), Corrector)
+
+
+def test_classifier_system_builds_p_vt_like_the_data_engine():
+    judge = RecordingJudge(0.7)
+    system = GraspClassifierSystem(judge, mapping_radius=RADIUS)
+    ctx = system.CreateDefaultContext()
+    xyz, rgb = box_cloud()
+    fix_visuo_tactile(system, ctx, xyz, rgb)
+    assert system.get_probability_output_port().Eval(ctx)[0] == pytest.approx(0.7)
+    p_vt, hand_C, state_C = judge.calls[-1]
+    # As data/executor.py: everything minus the cloud centroid, inactive pads' points NaN.
+    p_WC = xyz.mean(axis=0)
+    in_contact, intensity, points = touch(xyz)
+    points_C = points.reshape(6, 3) - p_WC
+    points_C[in_contact < 0.5] = np.nan
+    expected = map_tactile(xyz - p_WC, rgb, in_contact, intensity, points_C, RADIUS)
+    np.testing.assert_array_equal(p_vt, expected)
+    assert set(np.unique(p_vt[:, 6])) == {0, 1, 5}  # FF and TH mapped
+    h = hand_cloud()
+    np.testing.assert_allclose(hand_C[:, :3], h[:, :3] - p_WC, atol=1e-6)
+    np.testing.assert_array_equal(hand_C[:, 3], h[:, 3])
+    np.testing.assert_allclose(state_C.p, measured_state().p - p_WC, atol=1e-12)
+    np.testing.assert_allclose(state_C.q, measured_state().q, atol=1e-12)
+    np.testing.assert_array_equal(state_C.j, measured_state().j)
+    system.get_probability_output_port().Eval(ctx)
+    assert len(judge.calls) == 1  # cached on the inputs
+
+    # The real (tiny) classifier: a probability.
+    real = GraspClassifierSystem(tiny_classifier(), mapping_radius=RADIUS)
+    rctx = real.CreateDefaultContext()
+    fix_visuo_tactile(real, rctx, xyz, rgb)
+    y = real.get_probability_output_port().Eval(rctx)
+    assert y.shape == (1,) and 0.0 <= y[0] <= 1.0 and real.last_error == ""
+    # Bad input: NaN and a reason, no crash.
+    real.get_point_cloud_input_port().FixValue(rctx, PointCloud(0))
+    assert np.isnan(real.get_probability_output_port().Eval(rctx)[0]) and "0 points" in real.last_error
+
+
+@pytest.mark.parametrize("correction_target", ["target", "state"])
+def test_adapter_system_applies_the_correction_in_frame_c(correction_target):
+    system = GraspAdapterSystem(tiny_adapter(), mapping_radius=RADIUS, seed=7,
+                                correction_target=correction_target)
+    xyz, rgb = box_cloud()
+    target_W = HandState(P_OBJECT_W + [0.0, 0.0, 0.1], [0.5, 0.5, -0.5, 0.5], np.full(22, 0.4)).clamped()
+
+    def new_target():
+        ctx = system.CreateDefaultContext()
+        fix_visuo_tactile(system, ctx, xyz, rgb)
+        system.get_current_target_input_port().FixValue(ctx, target_W.to_vector())
+        return system.get_new_target_output_port().Eval(ctx).copy(), system.corrector.last_correction.copy()
+
+    (a, delta), (b, _) = new_target(), new_target()
+    assert_valid_state(a)
+    np.testing.assert_array_equal(a, b)  # deterministic for the same context
+    p_WC = xyz.mean(axis=0)
+    base_W = target_W if correction_target == "target" else measured_state()
+    expected = state_from_C(state_to_C(base_W, p_WC).apply_correction(delta), p_WC).to_vector()
+    np.testing.assert_allclose(a, expected, atol=1e-9)
+    assert isinstance(system.corrector, AdapterCorrector)
+
+
+# ---- the closed loop ---------------------------------------------------------------------------------
+@dataclass
+class _ScriptMemory:
+    status: SequencerStatus = field(default_factory=SequencerStatus)
+    countdown: int = 0
+    consumed: list = field(default_factory=list)  # (time, code, s_new) of every non-wait decision read
+
+
+class ScriptedSequencer(LeafSystem):
+    """The GraspSequencer's decision contract without planning: IDLE -> SETTLE (n updates) -> PRE_LIFT; in
+    PRE_LIFT it reads `decision` every update: WAIT stays, LIFT -> LIFT -> DONE, REGRASP (leaves at once)
+    -> RELEASE -> SETTLE -> PRE_LIFT with the new target (status.regrasps += 1)."""
+
+    def __init__(self, target_W: HandState, *, period: float = 0.01, settle_updates: int = 3):
+        super().__init__()
+        self._target0 = target_W
+        self._settle = settle_updates
+        self._decision = self.DeclareVectorInputPort("decision", 1 + STATE_DIM)
+        self._memory = self.DeclareAbstractState(AbstractValue.Make(_ScriptMemory()))
+        state_only = {self.abstract_state_ticket(self._memory)}
+        self.DeclareVectorOutputPort("sequencer.mode", 1, self._calc_mode, state_only)
+        self.DeclareAbstractOutputPort("sequencer.status", lambda: AbstractValue.Make(SequencerStatus()),
+                                       self._calc_status, state_only)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+
+    def memory(self, context) -> _ScriptMemory:
+        return context.get_abstract_state(self._memory).get_value()
+
+    def _calc_mode(self, context, out):
+        out.SetAtIndex(0, float(self.memory(context).status.mode))
+
+    def _calc_status(self, context, out):
+        out.set_value(copy.deepcopy(self.memory(context).status))
+
+    def _enter(self, m, mode, t, countdown=0):
+        m.status.mode = mode
+        m.status.timeline.append((mode.name.lower(), round(t, 4)))
+        m.countdown = countdown
+
+    def _update(self, context, state):
+        m = copy.deepcopy(self.memory(context))
+        t = context.get_time()
+        mode = m.status.mode
+        if mode == Mode.IDLE:
+            m.status.target = self._target0
+            self._enter(m, Mode.SETTLE, t, self._settle)
+        elif mode in (Mode.SETTLE, Mode.RELEASE, Mode.LIFT):
+            m.countdown -= 1
+            if m.countdown <= 0:
+                nxt = {Mode.SETTLE: Mode.PRE_LIFT, Mode.RELEASE: Mode.SETTLE, Mode.LIFT: Mode.DONE}[mode]
+                self._enter(m, nxt, t, self._settle)
+        elif mode == Mode.PRE_LIFT:
+            d = self._decision.Eval(context)
+            code = int(round(d[0]))
+            if code == Decision.LIFT:
+                m.consumed.append((t, code, None))
+                self._enter(m, Mode.LIFT, t, 2)
+            elif code == Decision.REGRASP:
+                m.consumed.append((t, code, d[1:].copy()))
+                m.status.target = HandState.from_vector(d[1:])
+                m.status.regrasps += 1
+                self._enter(m, Mode.RELEASE, t, 2)
+        state.get_mutable_abstract_state(self._memory).set_value(m)
+
+
+def _tactile_sources(builder, refinement, xyz, *, hand=None, state=None):
+    in_contact, intensity, points = touch(xyz)
+    for port, value in ((refinement.get_in_contact_input_port(), in_contact),
+                        (refinement.get_intensity_input_port(), intensity),
+                        (refinement.get_contact_points_input_port(), points)):
+        builder.Connect(builder.AddSystem(ConstantVectorSource(value)).get_output_port(), port)
+    builder.Connect(builder.AddSystem(ConstantValueSource(AbstractValue.Make(
+        hand_cloud() if hand is None else hand))).get_output_port(), refinement.get_hand_point_cloud_input_port())
+    if state is not False:
+        builder.Connect(builder.AddSystem(ConstantVectorSource((state or measured_state()).to_vector()))
+                        .get_output_port(), refinement.get_measured_state_input_port())
+
+
+def run_scripted_loop(judge, corrector, *, config=None, sequencer_period=0.01, t_end=1.5, cloud=None):
+    """Refinement + scripted sequencer; returns (sequencer memory, refinement outputs, iteration log)."""
+    xyz, rgb = cloud or box_cloud()
+    target_W = HandState(P_OBJECT_W + [0.0, 0.0, 0.1], [0.5, 0.5, -0.5, 0.5], np.full(22, 0.4)).clamped()
+    builder = DiagramBuilder()
+    seq = builder.AddSystem(ScriptedSequencer(target_W, period=sequencer_period))
+    ref = builder.AddSystem(GraspRefinement(judge, corrector, config or RefinementConfig(),
+                                            mapping_radius=RADIUS))
+    builder.Connect(seq.GetOutputPort("sequencer.mode"), ref.get_mode_input_port())
+    builder.Connect(seq.GetOutputPort("sequencer.status"), ref.get_status_input_port())
+    builder.Connect(ref.get_decision_output_port(), seq.GetInputPort("decision"))
+    builder.ExportInput(ref.get_point_cloud_input_port(), "object.point_cloud")
+    _tactile_sources(builder, ref, xyz)
+    iteration_log = LogVectorOutput(ref.get_iteration_output_port(), builder, 0.01)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    sim.AdvanceTo(t_end)
+    rctx = ref.GetMyContextFromRoot(ctx)
+    outputs = {name: ref.GetOutputPort(name).Eval(rctx) for name in
+               ("refinement.probabilities", "refinement.corrections", "refinement.log")}
+    outputs["decision"] = ref.get_decision_output_port().Eval(rctx)
+    iterations = iteration_log.FindLog(ctx).data()[0]
+    return seq.memory(seq.GetMyContextFromRoot(ctx)), outputs, iterations, target_W
+
+
+def test_success_predicted_lifts_at_the_first_pre_lift():
+    judge = RecordingJudge(0.9)
+    seq, out, iterations, _ = run_scripted_loop(judge, ShiftCorrector(), t_end=0.5)
+    assert [c for _, c, _ in seq.consumed] == [Decision.LIFT]
+    assert seq.status.mode == Mode.DONE
+    assert len(judge.calls) == 1
+    assert out["refinement.probabilities"] == [0.9] and out["refinement.corrections"] == []
+    (entry,) = out["refinement.log"]
+    assert entry["action"] == "lift" and entry["iteration"] == 0 and entry["y"] == 0.9
+    assert np.all(iterations == 0)
+    assert out["decision"][0] == Decision.WAIT  # back to WAIT once the sequencer left PRE_LIFT
+
+
+def test_predicted_failures_regrasp_K_times_then_lift():
+    judge, corrector = RecordingJudge(0.1), ShiftCorrector(step=(0.004, 0.0, -0.002))
+    config = RefinementConfig(max_iterations=5)
+    seq, out, iterations, target_W = run_scripted_loop(judge, corrector, config=config, t_end=2.0)
+    codes = [c for _, c, _ in seq.consumed]
+    assert codes == [Decision.REGRASP] * 5 + [Decision.LIFT]
+    # Once per pre-lift entry although the refinement updates every period.
+    assert len(judge.calls) == 6 and len(corrector.calls) == 5
+    assert [name for name, _ in seq.status.timeline].count("pre_lift") == 6
+    # Each re-grasp corrects the target being executed (world frame), so the steps add up.
+    for i, (_, _, s_new) in enumerate(seq.consumed[:5]):
+        np.testing.assert_allclose(s_new[:3], target_W.p + (i + 1) * corrector.step, atol=1e-9)
+        np.testing.assert_allclose(s_new[3:], target_W.to_vector()[3:], atol=1e-9)
+    # The corrector saw the target in C.
+    p_WC = box_cloud()[0].mean(axis=0)
+    np.testing.assert_allclose(corrector.calls[0][1].p, target_W.p - p_WC, atol=1e-12)
+    assert out["refinement.probabilities"] == [0.1] * 6
+    assert len(out["refinement.corrections"]) == 5
+    for delta in out["refinement.corrections"]:
+        np.testing.assert_allclose(delta[:3], corrector.step, atol=1e-12)
+        np.testing.assert_allclose(delta[3:], 0.0, atol=1e-9)
+    actions = [e["action"] for e in out["refinement.log"]]
+    assert actions == ["regrasp"] * 5 + ["lift"] and "K = 5" in out["refinement.log"][-1]["reason"]
+    assert [e["iteration"] for e in out["refinement.log"]] == [0, 1, 2, 3, 4, 5]
+    # The iteration output counts 1..K, one step per correction, never back.
+    values = [int(v) for v in iterations]
+    assert sorted(set(values)) == [0, 1, 2, 3, 4, 5] and values == sorted(values)
+    assert seq.status.mode == Mode.DONE
+
+
+def test_success_after_two_corrections():
+    judge = RecordingJudge([0.2, 0.4, 0.8])
+    seq, out, _, _ = run_scripted_loop(judge, ShiftCorrector(), t_end=1.0)
+    assert [c for _, c, _ in seq.consumed] == [Decision.REGRASP, Decision.REGRASP, Decision.LIFT]
+    assert out["refinement.probabilities"] == [0.2, 0.4, 0.8]
+
+
+def test_one_decision_per_entry_with_a_slower_sequencer():
+    # The sequencer updates every 30 ms, the refinement every 10 ms: it sees each pre-lift entry for
+    # several updates, and the decision must stay until the sequencer reads it, once.
+    judge = RecordingJudge(0.1)
+    seq, out, _, _ = run_scripted_loop(judge, ShiftCorrector(), config=RefinementConfig(max_iterations=2),
+                                       sequencer_period=0.03, t_end=2.0)
+    assert [c for _, c, _ in seq.consumed] == [Decision.REGRASP, Decision.REGRASP, Decision.LIFT]
+    assert len(judge.calls) == 3 and len(out["refinement.log"]) == 3
+
+
+def test_a_failing_judge_lifts_and_logs_the_error():
+    class Broken:
+        def probability(self, *args):
+            raise RuntimeError("model exploded")
+
+    seq, out, _, _ = run_scripted_loop(Broken(), ShiftCorrector(), t_end=0.5)
+    assert [c for _, c, _ in seq.consumed] == [Decision.LIFT]
+    (entry,) = out["refinement.log"]
+    assert entry["action"] == "lift" and "model exploded" in entry["error"] and np.isnan(entry["y"])
+
+
+def test_refinement_latches_the_cloud_at_rest():
+    # The cloud changes after the first (IDLE) update, as if the hand occluded the object: frame C and
+    # P_vt still come from the cloud at rest.
+    judge = RecordingJudge(0.9)
+    xyz, rgb = box_cloud()
+    target_W = measured_state()
+    builder = DiagramBuilder()
+    seq = builder.AddSystem(ScriptedSequencer(target_W))
+    ref = builder.AddSystem(GraspRefinement(judge, ShiftCorrector(), mapping_radius=RADIUS))
+    builder.Connect(seq.GetOutputPort("sequencer.mode"), ref.get_mode_input_port())
+    builder.Connect(seq.GetOutputPort("sequencer.status"), ref.get_status_input_port())
+    builder.Connect(ref.get_decision_output_port(), seq.GetInputPort("decision"))
+    builder.ExportInput(ref.get_point_cloud_input_port(), "object.point_cloud")
+    _tactile_sources(builder, ref, xyz)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    port = diagram.GetInputPort("object.point_cloud")
+    port.FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    sim.AdvanceTo(0.005)
+    port.FixValue(ctx, numpy_to_point_cloud(xyz[: N // 2] + 0.01, rgb[: N // 2]))
+    sim.AdvanceTo(0.3)
+    (p_vt, _, state_C), = judge.calls
+    np.testing.assert_allclose(p_vt[:, :3], xyz - xyz.mean(axis=0), atol=1e-6)
+    np.testing.assert_allclose(state_C.p, measured_state().p - xyz.mean(axis=0), atol=1e-12)
+
+
+def test_refinement_with_the_learned_models():
+    config = RefinementConfig(tau=1.0, max_iterations=2, seed=3)  # tau 1: the tiny classifier never passes
+    seq, out, _, target_W = run_scripted_loop(tiny_classifier(), tiny_adapter(), config=config, t_end=1.0)
+    assert [c for _, c, _ in seq.consumed] == [Decision.REGRASP, Decision.REGRASP, Decision.LIFT]
+    for _, _, s_new in seq.consumed[:2]:
+        assert_valid_state(s_new)
+    assert all(0.0 <= y <= 1.0 for y in out["refinement.probabilities"])
+    assert len(out["refinement.corrections"]) == 2
+    # Reproducible: the same seed and inputs give the same re-grasps.
+    seq2, _, _, _ = run_scripted_loop(tiny_classifier(), tiny_adapter(), config=config, t_end=1.0)
+    for (_, _, a), (_, _, b) in zip(seq.consumed[:2], seq2.consumed[:2]):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_refinement_drives_the_real_sequencer():
+    """GraspRefinement <-> GraspSequencer (IK planning against the cloud), without physics: the measured
+    state is held at the start pose (the sequencer reads it only to start)."""
+    xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
+    target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
+    judge, corrector = RecordingJudge(0.1), ShiftCorrector(step=(0.0, 0.0, 0.004))
+    fast = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_time=0.1, settle_time=0.05,
+                           release_time=0.05, lift_time=0.1, hold_time=0.1)
+    builder = DiagramBuilder()
+    seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=fast))
+    ref = builder.AddSystem(GraspRefinement(judge, corrector, RefinementConfig(max_iterations=3),
+                                            mapping_radius=RADIUS))
+    cloud = builder.AddSystem(ConstantValueSource(AbstractValue.Make(numpy_to_point_cloud(xyz, rgb))))
+    builder.Connect(builder.AddSystem(ConstantVectorSource(target.to_vector())).get_output_port(),
+                    seq.get_target_input_port())
+    builder.Connect(cloud.get_output_port(), seq.get_point_cloud_input_port())
+    builder.Connect(cloud.get_output_port(), ref.get_point_cloud_input_port())
+    start = HandState(target.p + [0.0, 0.0, 0.2], target.q, np.zeros(22))
+    measured = builder.AddSystem(ConstantVectorSource(start.to_vector()))
+    builder.Connect(measured.get_output_port(), seq.get_measured_state_input_port())
+    builder.Connect(measured.get_output_port(), ref.get_measured_state_input_port())
+    builder.Connect(seq.get_mode_output_port(), ref.get_mode_input_port())
+    builder.Connect(seq.get_status_output_port(), ref.get_status_input_port())
+    builder.Connect(ref.get_decision_output_port(), seq.get_decision_input_port())
+    _tactile_sources(builder, ref, xyz, state=False)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    ctx = sim.get_mutable_context()
+    sim.AdvanceTo(4.0)
+    status = seq.get_status_output_port().Eval(seq.GetMyContextFromRoot(ctx))
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    stages = [name for name, _ in status.timeline]
+    assert stages.count("pre_lift") == 4 and stages.count("release") == 3 and stages[-3:] == ["lift", "hold", "done"]
+    assert status.regrasps == 3 and len(judge.calls) == 4
+    np.testing.assert_allclose(status.target.p, target.p + 3 * corrector.step, atol=1e-9)
+    log = ref.get_log_output_port().Eval(ref.GetMyContextFromRoot(ctx))
+    assert [e["action"] for e in log] == ["regrasp"] * 3 + ["lift"]
+    # Each judgement comes one period after the sequencer entered PRE_LIFT.
+    entered = [t for name, t in status.timeline if name == "pre_lift"]
+    np.testing.assert_allclose([e["time"] for e in log], np.asarray(entered) + 0.01, atol=1e-9)
+
+
+def test_prelift_entry_and_config():
+    s = SequencerStatus(timeline=[("settle", 0.1), ("pre_lift", 0.2)], regrasps=0)
+    assert prelift_entry(s) == (0, 1)
+    cfg = yaml_load_typed(schema=RefinementConfig, data="tau: 0.6\nmax_iterations: 3\ncorrection_target: state\n")
+    assert cfg.tau == 0.6 and cfg.max_iterations == 3 and cfg.correction_target == "state"
+    for bad in (dict(tau=1.5), dict(max_iterations=-1), dict(period=0.0), dict(correction_target="x")):
+        with pytest.raises(ValueError):
+            RefinementConfig(**bad)
+    with pytest.raises(TypeError, match="neither a Judge"):
+        GraspRefinement(object(), ShiftCorrector())
+
+
+def test_visuo_tactile_in_c_matches_the_system():
+    xyz, rgb = box_cloud()
+    system = GraspClassifierSystem(RecordingJudge(), mapping_radius=RADIUS)
+    ctx = system.CreateDefaultContext()
+    fix_visuo_tactile(system, ctx, xyz, rgb)
+    obs = system.observation(ctx)
+    in_contact, intensity, points = touch(xyz)
+    direct = visuo_tactile_in_C(xyz, rgb, in_contact, intensity, points, hand_cloud(), measured_state(), RADIUS)
+    np.testing.assert_array_equal(obs.p_vt, direct.p_vt)
+    np.testing.assert_array_equal(obs.hand_cloud, direct.hand_cloud)
+
+
+def test_learned_proposer_plugs_into_the_pipeline():
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.episode import PARK_POSITION_W
+    from adadex_drake.scenario import load_scenario
+
+    proposer = LearnedGraspProposer(tiny_contact_map(), tiny_pose_generator())
+    pipeline = MakeGraspPipeline(load_scenario(), proposer=proposer)
+    ctx = pipeline.diagram.CreateDefaultContext()
+    st = pipeline.station_context(ctx)
+    pipeline.station.place_object(st, np.random.default_rng(0))
+    pipeline.station.hand.set_hand_state(pipeline.station.plant_context(st),
+                                         HandState(PARK_POSITION_W, [1, 0, 0, 0], np.zeros(22)))
+    s = proposer.GetOutputPort("target_grasp").Eval(proposer.GetMyContextFromRoot(ctx))
+    assert_valid_state(s)
+    xyz, _ = point_cloud_to_numpy(pipeline.station.GetOutputPort("object.point_cloud").Eval(st))
+    assert len(xyz) > 100 and proposer.last_error == ""
