@@ -139,7 +139,19 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     return EpisodeResult(success=not reason, reason=reason, timeline=list(status.timeline),
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
-                         target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall})
+                         target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall,
+                                                **_refinement_extras(pipeline, ctx)})
+
+
+def _refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
+    """The closed loop's record: y_k per iteration, the corrections, how many were made."""
+    ref = pipeline.refinement
+    if ref is None:
+        return {}
+    rctx = ref.GetMyContextFromRoot(ctx)
+    return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]),
+            "probabilities": [float(p) for p in ref.get_probabilities_output_port().Eval(rctx)],
+            "corrections": [list(map(float, c)) for c in ref.get_corrections_output_port().Eval(rctx)]}
 
 
 def push_test_reason(simulator: Simulator, station, st_ctx, criteria: SuccessCriteria) -> str:

@@ -1,0 +1,50 @@
+"""The shipped default weights (`adadex_drake/assets/weights/`) and loading a trained set from a run folder.
+
+A weights folder holds one checkpoint per model: `cmap`, `pose`, `classifier`, `adapter` (each a
+`.safetensors` + `.json` pair written by `adadex_drake.models.checkpoints.save_checkpoint`), and a
+`TRAINING.md` saying how they were made. `python -m adadex_drake.train all ... --out runs/NAME` writes
+`runs/NAME/<model>/best.*`; `load_models("runs/NAME")` reads either layout.
+"""
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from adadex_drake.data.schema import NUM_OBJECT_POINTS
+from adadex_drake.models.checkpoints import CheckpointError, load_checkpoint
+
+KINDS = {"cmap": "contact_map", "pose": "pose_generator", "classifier": "classifier", "adapter": "adapter"}
+
+
+def shipped_weights_dir() -> Path:
+    return Path(str(resources.files("adadex_drake") / "assets" / "weights"))
+
+
+@dataclass
+class GraspModels:
+    contact_map: object
+    pose: object
+    classifier: object
+    adapter: object
+
+
+def _checkpoint(folder: Path, name: str) -> Path:
+    flat = folder / f"{name}.json"
+    if flat.exists():
+        return flat
+    run = folder / name / "best.json"
+    if run.exists():
+        return run
+    raise CheckpointError(f"no '{name}' checkpoint in {folder} (looked for {flat} and {run}); train one with "
+                          f"`python -m adadex_drake.train {name} --data STORE --out RUN`")
+
+
+def load_models(folder=None, *, names=("cmap", "pose", "classifier", "adapter")) -> GraspModels:
+    """Loads the four models (or `names` of them; the others are None) from `folder` (default: shipped)."""
+    folder = Path(folder) if folder else shipped_weights_dir()
+    loaded = {}
+    for name in names:
+        path = _checkpoint(folder, name)
+        loaded[name] = load_checkpoint(path, expected_kind=KINDS[name], num_points=NUM_OBJECT_POINTS)
+    return GraspModels(contact_map=loaded.get("cmap"), pose=loaded.get("pose"),
+                       classifier=loaded.get("classifier"), adapter=loaded.get("adapter"))
