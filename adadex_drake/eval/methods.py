@@ -1,0 +1,317 @@
+"""The methods the evaluation compares: a registry from name to how its pipeline pieces are built.
+
+A method turns (`MethodContext`, scenario) into `MethodParts`: the proposer system (ports
+``object.point_cloud`` -> ``target_grasp``) and an optional `GraspRefinement` closing the loop at the
+pre-lift moment. `adadex_drake.diagrams.pipeline.MakeGraspPipeline` wires them the same way for every
+method, so methods differ only in their decisions.
+
+    name                      proposer                         closed loop (judge, corrector)
+    heuristic                 HeuristicGraspProposerSystem     - (open loop)
+    no-adaptation             LearnedGraspProposer             - (open loop; = ablation-no-adaptation)
+    adadexgrasp               LearnedGraspProposer             classifier, adapter
+    resample-cl               LearnedGraspProposer             classifier, ResampleCorrector
+    intuitive-closed-loop     HeuristicGraspProposerSystem     ContactCountJudge, MoveCloserCorrector
+    intuitive-closed-loop-learned  LearnedGraspProposer        ContactCountJudge, MoveCloserCorrector
+    analytic                  AnalyticGraspProposer            - (open loop)
+    ablation-*                LearnedGraspProposer             classifier, adapter (some ablated models)
+    diffuser, diffuser-vt, ppo                                 TODO: raise NotImplementedError
+
+Weights. ``MethodContext.weights`` is a folder that `adadex_drake.models.pretrained.load_models` reads
+(default: the shipped ``adadex_drake/assets/weights/``), e.g. ``runs/NAME`` written by
+``python -m adadex_drake.train all --data STORE --out runs/NAME``. An ablation's changed models are read from
+``<ablation_weights or weights>/<model>-<training ablation>/best.{json,safetensors}``, the folders
+``python -m adadex_drake.train all --ablation <training ablation> --out runs/NAME`` writes (see
+`adadex_drake.training.ablations`); the models it does not change come from the base folder. A missing
+checkpoint raises `MethodError` naming the train command.
+
+Models are loaded once per process (`_MODEL_CACHE`, keyed on the checkpoint path and its modification
+time) and used for inference only, so trials in one worker share them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+# The model modules (torch, diffusers) are imported where a model is loaded, not here: a worker that only
+# runs the heuristic or analytic baselines starts faster.
+
+__all__ = ["ABLATION_METHODS", "METHODS", "MethodContext", "MethodError", "MethodParts", "MethodSpec",
+           "build_method", "check_method", "get_method"]
+
+
+class MethodError(ValueError):
+    """A method cannot be built: unknown name, missing weights, or not implemented."""
+
+
+@dataclass
+class MethodContext:
+    """What a method needs besides the scenario. Plain data (picklable), sent to every worker.
+
+    Attributes:
+      weights: folder of the trained models (None: the shipped ``assets/weights``).
+      ablation_weights: run folder holding the ablations' ``<model>-<ablation>/`` sub-folders (None: `weights`).
+      seed: the trial's seed: seeds the proposer's candidates, the adapter's sampling and the resampling.
+      tau, max_iterations: the closed loop's threshold and K (paper: 0.5 and 5).
+      num_candidates: the learned proposer's K candidates (1: the model's deterministic grasp).
+      analytic_candidates: grasps the analytic baseline optimises per trial.
+    """
+
+    weights: str | None = None
+    ablation_weights: str | None = None
+    seed: int = 0
+    tau: float = 0.5
+    max_iterations: int = 5
+    num_candidates: int = 1
+    analytic_candidates: int = 16
+
+    def weights_dir(self) -> Path:
+        from adadex_drake.models.pretrained import shipped_weights_dir
+        return Path(self.weights).expanduser() if self.weights else shipped_weights_dir()
+
+    def ablation_dir(self) -> Path:
+        return Path(self.ablation_weights).expanduser() if self.ablation_weights else self.weights_dir()
+
+
+@dataclass
+class MethodParts:
+    proposer: object
+    refinement: object = None
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method of the registry.
+
+    Attributes:
+      name: the CLI name.
+      description: one line for the docs and the report.
+      build: (ctx, scenario) -> MethodParts.
+      models: the base models it loads (``cmap``, ``pose``, ``classifier``, ``adapter``), checked up front.
+      ablation: the training ablation name (`adadex_drake.training.ablations.ABLATIONS`) or None.
+      closed_loop: whether it has a refinement (the report's refinement statistics).
+      paper: the paper's (seen, unseen objects, unseen categories) success rates, % (None: not in the paper).
+      paper_name: the paper's row name.
+      implemented: False for the documented placeholders (building them raises NotImplementedError).
+    """
+
+    name: str
+    description: str
+    build: Callable
+    models: tuple[str, ...] = ()
+    ablation: str | None = None
+    closed_loop: bool = False
+    paper: tuple[float, float, float] | None = None
+    paper_name: str = ""
+    implemented: bool = True
+
+
+# ---- model loading ----------------------------------------------------------------------------------
+_MODEL_CACHE: dict[tuple, object] = {}
+
+_TRAIN_HINT = ("train them with `python -m adadex_drake.train all --data STORE --out runs/NAME` "
+               "(collect STORE with `python -m adadex_drake.collect --out STORE`) and pass --weights runs/NAME")
+
+
+def _cached_load(json_path: Path, kind: str):
+    key = (str(json_path.resolve()), json_path.stat().st_mtime_ns, kind)
+    if key not in _MODEL_CACHE:
+        from adadex_drake.data.schema import NUM_OBJECT_POINTS
+        from adadex_drake.models.checkpoints import load_checkpoint
+        _MODEL_CACHE[key] = load_checkpoint(json_path, expected_kind=kind, num_points=NUM_OBJECT_POINTS)
+    return _MODEL_CACHE[key]
+
+
+def _base_model(ctx: MethodContext, name: str, method: str):
+    from adadex_drake.models.checkpoints import CheckpointError
+    from adadex_drake.models.pretrained import KINDS, _checkpoint
+    folder = ctx.weights_dir()
+    try:
+        return _cached_load(_checkpoint(folder, name), KINDS[name])
+    except CheckpointError as e:
+        raise MethodError(f"method {method!r} needs the trained {name!r} model: {e}. To make all four: "
+                          f"{_TRAIN_HINT}") from None
+
+
+def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
+    from adadex_drake.models.checkpoints import CheckpointError
+    from adadex_drake.models.pretrained import KINDS
+    from adadex_drake.training.ablations import get_ablation, run_folder
+    abl = get_ablation(ablation)
+    if name not in abl.models:
+        return _base_model(ctx, name, method)
+    folder = ctx.ablation_dir() / run_folder(name, ablation)
+    kind = "image_classifier" if (name == "classifier" and abl.image_classifier) else KINDS[name]
+    json_path = folder / "best.json"
+    if not json_path.is_file():
+        raise MethodError(f"method {method!r} ({abl.description}) needs the ablated {name!r} model in "
+                          f"{folder}/best.json, which does not exist; train it with `python -m adadex_drake.train "
+                          f"all --ablation {ablation} --data STORE --out RUN` and pass --ablation-weights RUN "
+                          f"(or --weights RUN)")
+    try:
+        return _cached_load(json_path, kind)
+    except CheckpointError as e:
+        raise MethodError(f"method {method!r}: the ablated {name!r} model in {folder} cannot be loaded: {e}") from None
+
+
+# ---- builders ---------------------------------------------------------------------------------------
+def _refinement_config(ctx: MethodContext):
+    from adadex_drake.systems.grasp_refinement import RefinementConfig
+    return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31))
+
+
+def _heuristic_proposer(scenario):
+    from adadex_drake.systems.heuristic_proposer_system import HeuristicGraspProposerSystem
+    return HeuristicGraspProposerSystem(table_top_z=scenario.table.top_z)
+
+
+def _learned_proposer(ctx, cmap, pose):
+    from adadex_drake.systems.grasp_pose_generator import LearnedGraspProposer
+    n = ctx.num_candidates if getattr(pose, "latent_dim", 0) else 1
+    return LearnedGraspProposer(cmap, pose, num_candidates=n, seed=ctx.seed % (2**31))
+
+
+def _build_heuristic(ctx, scenario, name):
+    return MethodParts(_heuristic_proposer(scenario))
+
+
+def _build_no_adaptation(ctx, scenario, name):
+    return MethodParts(_learned_proposer(ctx, _base_model(ctx, "cmap", name), _base_model(ctx, "pose", name)))
+
+
+def _refinement(scenario, ctx, judge, corrector):
+    from adadex_drake.systems.grasp_refinement import GraspRefinement
+    return GraspRefinement(judge, corrector, _refinement_config(ctx), mapping_radius=scenario.tactile.mapping_radius)
+
+
+def _build_adadexgrasp(ctx, scenario, name, ablation=None):
+    load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
+    cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
+    judge, corrector = classifier, adapter
+    if classifier.config.get("dense_tactile") or adapter.config.get("dense_tactile"):
+        from adadex_drake.eval.baselines import DenseTactileCorrector, DenseTactileJudge
+        sat = scenario.tactile.saturation_force
+        if classifier.config.get("dense_tactile"):
+            judge = DenseTactileJudge(classifier, sat)
+        if adapter.config.get("dense_tactile"):
+            corrector = DenseTactileCorrector(adapter, sat, seed=ctx.seed % (2**31))
+    return MethodParts(_learned_proposer(ctx, cmap, pose), _refinement(scenario, ctx, judge, corrector))
+
+
+def _build_resample(ctx, scenario, name):
+    from adadex_drake.eval.baselines import ResampleCorrector
+    cmap, pose, classifier = (_base_model(ctx, m, name) for m in ("cmap", "pose", "classifier"))
+    corrector = ResampleCorrector(cmap, pose, seed=ctx.seed % (2**31))
+    return MethodParts(_learned_proposer(ctx, cmap, pose), _refinement(scenario, ctx, classifier, corrector))
+
+
+def _build_intuitive(ctx, scenario, name, learned=False):
+    from adadex_drake.eval.baselines import ContactCountJudge, MoveCloserCorrector
+    proposer = (_learned_proposer(ctx, _base_model(ctx, "cmap", name), _base_model(ctx, "pose", name)) if learned
+                else _heuristic_proposer(scenario))
+    return MethodParts(proposer, _refinement(scenario, ctx, ContactCountJudge(), MoveCloserCorrector()))
+
+
+def _build_analytic(ctx, scenario, name):
+    from adadex_drake.eval.baselines import AnalyticGraspProposer
+    return MethodParts(AnalyticGraspProposer(table_top_z=scenario.table.top_z,
+                                             num_candidates=ctx.analytic_candidates, seed=ctx.seed % (2**31)))
+
+
+def _todo(what: str):
+    def build(ctx, scenario, name):
+        raise NotImplementedError(f"method {name!r} ({what}) is not implemented yet: it is a placeholder in "
+                                  "adadex_drake/eval/methods.py (see docs/evaluation.md, 'Not implemented')")
+    return build
+
+
+def _with_name(fn, **kw):
+    return lambda ctx, scenario, name: fn(ctx, scenario, name, **kw)
+
+
+# Evaluation name -> training ablation name (`adadex_drake.training.ablations.ABLATIONS`), with the paper's
+# row and numbers (Table 2 and the supplementary).
+ABLATION_METHODS: dict[str, tuple[str, str, tuple | None]] = {
+    "ablation-cid-generation": ("no_contact_ids_generation", "w/o contact id in generation", (79, 75, 69)),
+    "ablation-cid-adaptation": ("no_contact_ids_adaptation", "w/o contact id in adaptation", (84, 72, 73)),
+    "ablation-object-only": ("object_only", "Object-only", (72, 67, 61)),
+    "ablation-no-tactile": ("no_tactile", "Full Point Cloud w/o tactile", (78, 74, 67)),
+    "ablation-image": ("image", "w/o PC", (74, 71, 64)),
+    "ablation-no-cmap": ("no_contact_map", "w/o contact map (supp.)", (82, 78, 77)),
+    "ablation-pair-se3": ("pair_se3", "pairs by SE(3) only (supp.)", (82, 75, 61)),
+    "ablation-pair-joints": ("pair_joints", "pairs by joints only (supp.)", (84, 72, 57)),
+    "ablation-dense-tactile": ("dense_tactile", "dense tactile modality (supp.)", None),
+}
+
+
+def _registry() -> dict[str, MethodSpec]:
+    m = [
+        MethodSpec("heuristic", "the heuristic (geometric) proposer, open loop", _build_heuristic),
+        MethodSpec("no-adaptation", "learned contact map + pose generator, open loop", _build_no_adaptation,
+                   models=("cmap", "pose"), paper=(81, 78, 59), paper_name="w/o adaptation"),
+        MethodSpec("adadexgrasp", "learned proposer + classifier-triggered adapter corrections (the paper's method)",
+                   _build_adadexgrasp, models=("cmap", "pose", "classifier", "adapter"), closed_loop=True,
+                   paper=(91, 82, 83), paper_name="Ours"),
+        MethodSpec("resample-cl", "learned proposer; the classifier triggers a fresh grasp from the generator",
+                   _build_resample, models=("cmap", "pose", "classifier"), closed_loop=True,
+                   paper=(59, 52, 46), paper_name="UniDexGrasp-CL"),
+        MethodSpec("intuitive-closed-loop", "heuristic proposer; rule: no thumb + 1 contact -> close the "
+                   "untouched fingers, palm 1 cm closer", _with_name(_build_intuitive), closed_loop=True,
+                   paper=(76, 71, 65), paper_name="Intuitive Closed-Loop"),
+        MethodSpec("intuitive-closed-loop-learned", "as intuitive-closed-loop, from the learned proposer's grasp",
+                   _with_name(_build_intuitive, learned=True), models=("cmap", "pose"), closed_loop=True,
+                   paper=(76, 71, 65), paper_name="Intuitive Closed-Loop"),
+        MethodSpec("analytic", "grasp synthesis on the convex hull of the perceived cloud, open loop",
+                   _build_analytic),
+        MethodSpec("diffuser", "TODO: DexDiffuser-style diffusion grasp sampler (no tactile)",
+                   _todo("a DexDiffuser-style generator"), paper=(71, 69, 55), paper_name="DexDiffuser",
+                   implemented=False),
+        MethodSpec("diffuser-vt", "TODO: DexDiffuser with tactile conditioning in refinement",
+                   _todo("DexDiffuser-VT"), closed_loop=True, paper=(75, 71, 57), paper_name="DexDiffuser-VT",
+                   implemented=False),
+        MethodSpec("ppo", "TODO: PPO policy on the visuo-tactile inputs (UniDexGrasp (PPO))",
+                   _todo("a PPO policy"), closed_loop=True, paper=(52, 46, 40), paper_name="UniDexGrasp (PPO)",
+                   implemented=False),
+    ]
+    for name, (abl, row, paper) in ABLATION_METHODS.items():
+        m.append(MethodSpec(name, f"ablation {abl}: adadexgrasp with the {abl} models", _with_name(
+            _build_adadexgrasp, ablation=abl), models=("cmap", "pose", "classifier", "adapter"), ablation=abl,
+            closed_loop=True, paper=paper, paper_name=row))
+    out = {s.name: s for s in m}
+    out["ablation-no-adaptation"] = MethodSpec(
+        "ablation-no-adaptation", "= no-adaptation", _build_no_adaptation, models=("cmap", "pose"),
+        paper=(81, 78, 59), paper_name="w/o adaptation")
+    return out
+
+
+METHODS: dict[str, MethodSpec] = _registry()
+
+
+def get_method(name: str) -> MethodSpec:
+    try:
+        return METHODS[name]
+    except KeyError:
+        import difflib
+        close = difflib.get_close_matches(name, list(METHODS), n=3, cutoff=0.5)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise MethodError(f"unknown method {name!r}{hint}. Methods: {', '.join(METHODS)}") from None
+
+
+def check_method(name: str, ctx: MethodContext) -> None:
+    """Fails early (MethodError / NotImplementedError) when `name` cannot be built: unknown, a placeholder,
+    or weights missing. Loads (and caches) the models it needs."""
+    spec = get_method(name)
+    if not spec.implemented:
+        spec.build(ctx, None, name)  # raises NotImplementedError with the message
+    for m in spec.models:
+        if spec.ablation:
+            _ablation_model(ctx, m, spec.ablation, name)
+        else:
+            _base_model(ctx, m, name)
+
+
+def build_method(name: str, ctx: MethodContext, scenario) -> MethodParts:
+    """The proposer and refinement of method `name` for `scenario` (a validated Scenario)."""
+    spec = get_method(name)
+    return spec.build(ctx, scenario, name)

@@ -1,0 +1,449 @@
+"""The evaluation protocol: trials, their seeds, running them in worker processes or on Ray, resuming.
+
+A trial is (method, split, object, trial index). Its seed is derived from the command's seed, the object
+and the trial index ONLY (`trial_seed`), never from the method: every method meets the same object
+placement (``scenario.seed``) and the same camera noise (``scenario.point_cloud.seed``) in trial i of an
+object, so methods are compared on paired trials. The seed also seeds the method's own randomness (the
+proposer's candidates, the adapter's sampling; `MethodContext.seed`). A trial builds its own pipeline
+from that seed in whatever process runs it, so its result does not depend on the worker, the order or
+whether it ran in a process pool or on Ray.
+
+Results are appended, one JSON line per finished trial, to ``OUT/trials.jsonl`` by the main process
+(flushed and fsynced after each line). On restart `TrialLog.load` drops lines that do not parse (the
+truncated last line of an interrupted write), rewriting the file without them, and the trials already in
+the log are skipped: stopping with Ctrl-C at any time and running the same command again finishes the
+evaluation. ``OUT/config.json`` keeps the settings that make trials comparable (seed, contact model,
+scenario, weights, closed-loop settings); resuming with different ones is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import socket
+import sys
+import tempfile
+import time
+import traceback
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from adadex_drake.eval.methods import MethodContext
+
+__all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "json_safe", "plan_trials",
+           "resolve_objects", "run_trial", "run_trials", "trial_seed", "write_json_atomic", "write_text_atomic"]
+
+#: Mixed into every trial seed so evaluation placements never coincide with the data engine's shards
+#: (`adadex_drake.data.collector.shard_seed` uses the same (seed, object, index) inputs).
+EVAL_SEED_DOMAIN = zlib.crc32(b"adadex_drake/eval")
+
+
+def trial_seed(seed: int, object_key: str, trial_index: int) -> int:
+    """A 63-bit seed from (command seed, object, trial index) only: the same for every method."""
+    ss = np.random.SeedSequence([int(seed), zlib.crc32(object_key.encode()), int(trial_index), EVAL_SEED_DOMAIN])
+    return int(ss.generate_state(2, np.uint32).astype(np.uint64).view(np.uint64)[0] >> np.uint64(1))
+
+
+# ---- atomic files -----------------------------------------------------------------------------------
+def write_bytes_atomic(path: Path, data: bytes) -> Path:
+    """Writes `data` to a temporary file next to `path`, fsyncs it, then os.replace()s it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_text_atomic(path: Path, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode())
+
+
+def json_safe(x):
+    """NaN / inf -> None, numpy -> Python, tuples -> lists, recursively (strict JSON)."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    return x
+
+
+def write_json_atomic(path: Path, obj) -> Path:
+    return write_text_atomic(path, json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
+
+
+# ---- objects ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EvalObject:
+    """An object to evaluate on. `key` names it in trial seeds and results (registry name or mesh stem)."""
+
+    key: str
+    spec: str  # what the scenario's `object` gets: a registry name or a mesh file path
+    split: str  # a registry split, or "user" for mesh files
+    category: str
+    scale: float = 1.0
+
+
+def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.0) -> list[EvalObject]:
+    """The objects of `split` ("seen", "unseen_objects", "unseen_categories" or "all"), or those of `objects`.
+
+    `objects` (it overrides `split`): comma-separated registry names, mesh files (.obj/.stl/.ply) or folders
+    of mesh files (every supported file in it, sorted). Mesh files are imported (and checked) here; they
+    get split and category "user" and are scaled by `scale` (e.g. 0.001 for millimetres).
+
+    Raises:
+      UnknownObjectError, MeshImportError, ValueError: a bad name, file, folder or split.
+    """
+    from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, load_user_mesh
+    from adadex_drake.objects.registry import SPLITS, UnknownObjectError, list_objects
+
+    registry = {e.name: e for e in list_objects()}
+    if not objects:
+        if split != "all" and split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; splits: {', '.join(SPLITS)}, all")
+        entries = [e for s in (SPLITS if split == "all" else (split,)) for e in list_objects(s)]
+        return [EvalObject(e.name, e.name, e.split, e.category) for e in entries]
+    out: list[EvalObject] = []
+    for item in (s.strip() for s in objects.split(",")):
+        if not item:
+            continue
+        if item in registry:
+            e = registry[item]
+            out.append(EvalObject(e.name, e.name, e.split, e.category))  # `scale` is for mesh files only
+            continue
+        path = Path(item).expanduser()
+        if path.is_dir():
+            files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUPPORTED_EXTENSIONS)
+            if not files:
+                raise ValueError(f"--objects: folder {path} has no mesh files ({', '.join(SUPPORTED_EXTENSIONS)})")
+        elif path.suffix or "/" in item or os.sep in item or path.exists():
+            files = [path]
+        else:
+            from adadex_drake.objects.registry import resolve_object
+            resolve_object(item)  # raises UnknownObjectError with close names
+            raise UnknownObjectError(f"unknown object {item!r}")
+        for f in files:
+            model = load_user_mesh(f, scale=scale)  # raises MeshImportError naming the problem
+            out.append(EvalObject(model.name, str(f.resolve()), "user", "user", scale))
+    keys = [o.key for o in out]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise ValueError(f"--objects: several objects are named {', '.join(dup)} (mesh files with the same stem?)")
+    if not out:
+        raise ValueError("--objects: no objects given")
+    return out
+
+
+# ---- trials -----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Trial:
+    method: str
+    split: str
+    category: str
+    object: str  # EvalObject.key
+    object_spec: str
+    scale: float
+    index: int
+    seed: int
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return (self.method, self.object, self.index)
+
+
+def plan_trials(methods: list[str], objects: list[EvalObject], trials_per_object: int, seed: int) -> list[Trial]:
+    """All trials, interleaved (trial index, then object, then method) so an interrupted run has balanced,
+    paired results."""
+    return [Trial(m, o.split, o.category, o.key, o.spec, o.scale, i, trial_seed(seed, o.key, i))
+            for i in range(trials_per_object) for o in objects for m in methods]
+
+
+@dataclass
+class TrialTask:
+    """Everything a worker needs, as plain data (picklable)."""
+
+    trial: Trial
+    scenario_yaml: str
+    context: MethodContext
+    max_sim_time: float = 40.0
+    push_test: bool = False
+
+
+def _scenario_for(task: TrialTask):
+    from pydrake.common.yaml import yaml_load_typed
+
+    from adadex_drake.scenario import Scenario
+    scenario = yaml_load_typed(schema=Scenario, data=task.scenario_yaml, defaults=Scenario())
+    t = task.trial
+    scenario.object = t.object_spec
+    scenario.object_scale = t.scale
+    scenario.seed = t.seed
+    scenario.point_cloud.seed = t.seed % (2**31)
+    return scenario.validate()
+
+
+def run_trial(task: TrialTask) -> dict:
+    """Runs one trial in this process; returns its JSON-safe record (never raises for a failed episode:
+    an exception inside the episode is recorded as a failure with its ``error``)."""
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.episode import run_episode
+    from adadex_drake.eval.methods import build_method
+
+    t = task.trial
+    wall0 = time.perf_counter()
+    rec = {"method": t.method, "split": t.split, "category": t.category, "object": t.object,
+           "object_spec": t.object_spec, "trial": t.index, "seed": t.seed, "success": False, "reason": "",
+           "error": None, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    try:
+        scenario = _scenario_for(task)
+        ctx = dataclasses.replace(task.context, seed=t.seed)
+        parts = build_method(t.method, ctx, scenario)
+        pipeline = MakeGraspPipeline(scenario, proposer=parts.proposer, refinement=parts.refinement)
+        rec["build_time"] = time.perf_counter() - wall0
+        rec["object_size"] = float(pipeline.station.object_model.max_dimension)
+        result = run_episode(scenario, pipeline=pipeline, max_sim_time=task.max_sim_time,
+                             push_test=task.push_test, log=lambda *a: None)
+    except Exception as e:  # recorded, not raised: one broken trial must not stop an evaluation
+        rec.update(reason=f"error: {type(e).__name__}: {e}", error=traceback.format_exc(limit=8),
+                   wall_time=time.perf_counter() - wall0)
+        return json_safe(rec)
+    threshold = scenario.tactile.contact_threshold
+    force = np.asarray(result.tactile_force, dtype=float)
+    intensity = np.asarray(result.tactile_intensity, dtype=float)
+    touching = force > threshold
+    ex = result.extras
+    closed = pipeline.refinement is not None
+    iterations = int(ex.get("iterations", 0)) if closed else None
+    rec.update(
+        success=bool(result.success), reason=result.reason, timeline=[[s, float(tt)] for s, tt in result.timeline],
+        closed_loop=closed, iterations=iterations, triggered=(iterations >= 1) if closed else None,
+        probabilities=ex.get("probabilities", []), corrections=ex.get("corrections", []),
+        tactile_force=force, tactile_intensity=intensity, contact_pads=int(touching.sum()),
+        fingers_in_contact=int(touching[:5].sum()),
+        mean_intensity=float(intensity[touching].mean()) if touching.any() else 0.0,
+        mean_intensity_all=float(intensity.mean()),
+        object_rise=result.object_rise, slip=result.slip, sim_time=result.sim_time,
+        wall_time=time.perf_counter() - wall0, episode_wall_time=result.wall_time,
+        sim_wall_time=ex.get("sim_wall_time"),
+        target=result.target.to_vector() if result.target is not None else None)
+    return json_safe(rec)
+
+
+# ---- the log ----------------------------------------------------------------------------------------
+class TrialLog:
+    """``OUT/trials.jsonl``: one JSON object per finished trial, appended and fsynced line by line."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    @staticmethod
+    def key(rec: dict) -> tuple[str, str, int]:
+        return (rec["method"], rec["object"], int(rec["trial"]))
+
+    def load(self, *, repair: bool = True, log=None) -> list[dict]:
+        """The records; lines that do not parse (a truncated last line) are dropped and, with `repair`, the
+        file is rewritten (atomically) without them so appends start on a clean line. Later duplicates
+        of a trial replace earlier ones."""
+        if not self.path.exists():
+            return []
+        raw = self.path.read_bytes()
+        good, bad = [], 0
+        for line in raw.split(b"\n"):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                self.key(rec)
+                good.append(rec)
+            except (ValueError, KeyError, TypeError):
+                bad += 1
+        if bad or (raw and not raw.endswith(b"\n")):
+            if repair:
+                text = "".join(json.dumps(r, allow_nan=False) + "\n" for r in good)
+                write_text_atomic(self.path, text)
+            if bad and log:
+                log(f"{self.path}: dropped {bad} unreadable line(s) (an interrupted write); those trials are redone")
+        by_key = {}
+        for r in good:
+            by_key[self.key(r)] = r
+        return list(by_key.values())
+
+    def append(self, rec: dict) -> None:
+        line = json.dumps(json_safe(rec), allow_nan=False) + "\n"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+# ---- running many trials ----------------------------------------------------------------------------
+def _worker_init(ignore_sigint: bool = False):
+    # One torch thread per worker: the workers are the parallelism; more threads would oversubscribe.
+    # Pool workers ignore Ctrl-C: the main process handles it and stops them (`run_trials`).
+    if ignore_sigint:
+        import signal
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import torch
+    torch.set_num_threads(1)
+
+
+def run_trials(tasks: list[TrialTask], *, workers: int = 1, ray_address: str | None = None):
+    """Runs the tasks, yielding records as trials finish (in any order)."""
+    if not tasks:
+        return
+    if ray_address:
+        yield from _run_on_ray(tasks, ray_address, workers)
+        return
+    if workers <= 1:
+        _worker_init()
+        for t in tasks:
+            yield run_trial(t)
+        return
+    # spawn, not fork: Drake, VTK and torch hold threads and GL state that do not survive a fork.
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                               initargs=(True,))
+    try:
+        futures = [pool.submit(run_trial, t) for t in tasks]
+        for f in as_completed(futures):
+            yield f.result()
+    except BaseException:  # KeyboardInterrupt, or the consumer closing the generator
+        # The workers ignore SIGINT and would finish their trial first: stop the processes this pool
+        # started (their trials are not in the log, so a rerun redoes them).
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=10)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _ray_trial(task: TrialTask) -> dict:
+    _worker_init()
+    return run_trial(task)
+
+
+def _run_on_ray(tasks: list[TrialTask], address: str, workers: int):
+    """The same `run_trial` as Ray tasks on a cluster (`address`) or a local one ("local": bound to
+    127.0.0.1, no dashboard, `workers` CPUs)."""
+    import ray
+    if not ray.is_initialized():
+        if address == "local":
+            ray.init(include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
+                     num_cpus=max(1, workers))
+        else:
+            ray.init(address=address, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(_ray_trial)
+    pending = [remote.remote(t) for t in tasks]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield ray.get(ref)
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref)
+        raise
+
+
+# ---- the run's configuration ------------------------------------------------------------------------
+#: config.json fields that must match to resume into an existing output folder.
+COMPARABLE = ("seed", "contact", "scenario_sha256", "weights", "ablation_weights", "tau", "max_iterations",
+              "num_candidates", "analytic_candidates", "max_sim_time", "push_test")
+
+
+@dataclass
+class EvalConfig:
+    """One evaluation command's settings, saved as ``OUT/config.json``."""
+
+    seed: int = 0
+    contact: str = "point"
+    scenario_yaml: str = ""
+    weights: str | None = None
+    ablation_weights: str | None = None
+    tau: float = 0.5
+    max_iterations: int = 5
+    num_candidates: int = 1
+    analytic_candidates: int = 16
+    max_sim_time: float = 40.0
+    push_test: bool = False
+    methods: list = field(default_factory=list)
+    objects: list = field(default_factory=list)  # [EvalObject as dict]
+    trials_per_object: int = 10
+    command: str = ""
+
+    def context(self) -> MethodContext:
+        return MethodContext(weights=self.weights, ablation_weights=self.ablation_weights, tau=self.tau,
+                             max_iterations=self.max_iterations, num_candidates=self.num_candidates,
+                             analytic_candidates=self.analytic_candidates)
+
+    def as_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["scenario_sha256"] = hashlib.sha256(self.scenario_yaml.encode()).hexdigest()
+        return d
+
+
+def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
+    """The saved config of `out` merged with `cfg`'s methods and objects; ValueError if they differ in a
+    `COMPARABLE` field. None when `out` has no config yet."""
+    path = Path(out) / "config.json"
+    if not path.exists():
+        return None
+    old = json.loads(path.read_text())
+    new = cfg.as_json()
+    diff = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in COMPARABLE if old.get(k) != new.get(k)]
+    old_objects = {o["key"]: o for o in old.get("objects", [])}
+    for o in new["objects"]:
+        was = old_objects.get(o["key"])
+        if was and (was.get("spec"), was.get("scale")) != (o["spec"], o["scale"]):
+            diff.append(f"object {o['key']}: {was.get('spec')} x {was.get('scale')} -> {o['spec']} x {o['scale']}")
+    if diff:
+        raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(diff)}); its trials would not "
+                         "be comparable. Use another --out, or the same settings to resume it")
+    return old
+
+
+def merged_config(old: dict | None, cfg: EvalConfig) -> dict:
+    """config.json content: `cfg`, with the methods and objects of earlier runs into the same folder kept."""
+    new = cfg.as_json()
+    if old:
+        new["methods"] = list(dict.fromkeys([*old.get("methods", []), *new["methods"]]))
+        seen = {o["key"] for o in new["objects"]}
+        new["objects"] = [*new["objects"], *[o for o in old.get("objects", []) if o["key"] not in seen]]
+        new["trials_per_object"] = max(int(old.get("trials_per_object", 0)), int(new["trials_per_object"]))
+        new["created"] = old.get("created")
+    new.setdefault("created", None)
+    if not new["created"]:
+        new["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    new["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    new["python"] = sys.version.split()[0]
+    return new

@@ -1,0 +1,331 @@
+"""The evaluation: Wilson intervals, paired trial seeds, methods and baselines, a tiny real run and resume.
+
+The real run (`heuristic` on box_00, 2 trials, point contact) goes through the CLI in a subprocess with
+``--workers 1``; it is shared by the report and resume tests (module fixture). Everything else is in-process
+and needs no simulation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from adadex_drake.eval.baselines import (FLEXION_JOINTS, ContactCountJudge, MoveCloserCorrector, ResampleCorrector,
+                                         dense_p_vt, pads_in_contact)
+from adadex_drake.eval.methods import METHODS, MethodContext, MethodError, build_method, check_method
+from adadex_drake.eval.protocol import (EvalObject, TrialLog, TrialTask, _scenario_for, plan_trials, resolve_objects,
+                                        trial_seed)
+from adadex_drake.eval.report import summarize, wilson_interval
+from adadex_drake.hand.spec import shadow_hand_spec
+from adadex_drake.hand.state import HandState
+
+torch.set_num_threads(1)
+SPEC = shadow_hand_spec()
+NAMES = SPEC.joint_names()
+
+
+# ---- statistics and seeds ---------------------------------------------------------------------------
+def test_wilson_interval_matches_hand_computed_values():
+    # 7/10: p = 0.7, z = 1.96: centre 0.89208 / 1.38416 = 0.64449, half 1.96 * 0.17495 / 1.38416 = 0.24773.
+    lo, hi = wilson_interval(7, 10)
+    assert lo == pytest.approx(0.3968, abs=1e-3) and hi == pytest.approx(0.8922, abs=1e-3)
+    lo, hi = wilson_interval(0, 10)  # never below 0: [0, z^2 / (n + z^2)] = [0, 0.2775]
+    assert lo == 0.0 and hi == pytest.approx(3.8416 / 13.8416, abs=1e-4)
+    lo, hi = wilson_interval(10, 10)
+    assert hi == pytest.approx(1.0) and lo == pytest.approx(10 / 13.8416, abs=1e-4)
+    assert all(math.isnan(v) for v in wilson_interval(0, 0))
+
+
+def test_trial_seed_depends_on_object_and_index_not_on_the_method():
+    objs = [EvalObject("box_00", "box_00", "seen", "box"), EvalObject("mug_00", "mug_00", "seen", "mug")]
+    trials = plan_trials(["heuristic", "adadexgrasp", "analytic"], objs, 3, seed=7)
+    assert len(trials) == 18
+    by = {}
+    for t in trials:
+        by.setdefault((t.object, t.index), set()).add(t.seed)
+        assert t.seed == trial_seed(7, t.object, t.index)
+    assert all(len(s) == 1 for s in by.values())  # one seed per (object, index), whatever the method
+    seeds = [next(iter(s)) for s in by.values()]
+    assert len(set(seeds)) == len(seeds)  # distinct across objects and indices
+    assert trial_seed(8, "box_00", 0) != trial_seed(7, "box_00", 0)
+    # The scenarios two methods get for the same trial are identical: placement and camera noise seeds.
+    from pydrake.common.yaml import yaml_dump_typed
+
+    from adadex_drake.scenario import load_scenario
+    yaml = yaml_dump_typed(load_scenario())
+    a, b = (next(t for t in trials if t.method == m and t.object == "mug_00" and t.index == 2)
+            for m in ("heuristic", "adadexgrasp"))
+    sa, sb = _scenario_for(TrialTask(a, yaml, MethodContext())), _scenario_for(TrialTask(b, yaml, MethodContext()))
+    assert (sa.seed, sa.point_cloud.seed, sa.object) == (sb.seed, sb.point_cloud.seed, sb.object) == (
+        a.seed, a.seed % 2**31, "mug_00")
+
+
+def test_resolve_objects_splits_names_and_bad_input(tmp_path):
+    seen = resolve_objects("seen")
+    assert len(seen) == 20 and {o.split for o in seen} == {"seen"}
+    assert len(resolve_objects("all")) == 50
+    mixed = resolve_objects("seen", "torus_00,box_00")
+    assert [(o.key, o.split) for o in mixed] == [("torus_00", "unseen_categories"), ("box_00", "seen")]
+    from adadex_drake.objects.registry import UnknownObjectError
+    with pytest.raises(UnknownObjectError, match="box_0"):
+        resolve_objects("seen", "box_0x")
+    with pytest.raises(ValueError, match="no mesh files"):
+        resolve_objects("seen", str(tmp_path))
+    import trimesh
+    trimesh.creation.box((60, 50, 90)).export(tmp_path / "carton.obj")  # millimetres
+    user = resolve_objects("seen", f"{tmp_path},box_00", scale=0.001)
+    assert [(o.key, o.split, o.category, o.scale) for o in user] == [("carton", "user", "user", 0.001),
+                                                                     ("box_00", "seen", "box", 1.0)]
+    assert user[0].spec == str((tmp_path / "carton.obj").resolve())
+
+
+# ---- trial log ----------------------------------------------------------------------------------------
+def test_trial_log_drops_a_truncated_last_line(tmp_path):
+    log = TrialLog(tmp_path / "trials.jsonl")
+    log.append({"method": "m", "object": "o", "trial": 0, "success": True})
+    log.append({"method": "m", "object": "o", "trial": 1, "success": False})
+    text = log.path.read_text()
+    log.path.write_text(text[:-15])  # cut the second line mid-way, as a kill during the write would
+    messages = []
+    recs = log.load(log=messages.append)
+    assert [r["trial"] for r in recs] == [0] and "dropped 1" in messages[0]
+    assert log.path.read_text() == text.splitlines(keepends=True)[0]  # repaired: appends start clean
+    log.append({"method": "m", "object": "o", "trial": 1, "success": True})
+    assert [r["trial"] for r in log.load()] == [0, 1]
+
+
+# ---- methods ------------------------------------------------------------------------------------------
+def _tiny_weights(folder: Path, ablations=()) -> Path:
+    from adadex_drake.models.adapter import GraspAdapter
+    from adadex_drake.models.checkpoints import save_checkpoint
+    from adadex_drake.models.classifier import GraspClassifier
+    from adadex_drake.models.contact_map import ContactMapModel
+    from adadex_drake.models.pose_generator import GraspPoseGenerator
+    from adadex_drake.training.tasks import MODEL_PRESETS
+    tiny = MODEL_PRESETS["tiny"]
+    torch.manual_seed(0)
+    save_checkpoint(ContactMapModel(**tiny["cmap"]), folder / "cmap")
+    save_checkpoint(GraspPoseGenerator(**tiny["pose"]), folder / "pose")
+    save_checkpoint(GraspClassifier(**tiny["classifier"]), folder / "classifier")
+    save_checkpoint(GraspAdapter(**tiny["adapter"], num_inference_steps=2), folder / "adapter")
+    if "object_only" in ablations:
+        save_checkpoint(GraspClassifier(**tiny["classifier"], use_hand_cloud=False),
+                        folder / "classifier-object_only" / "best")
+    return folder
+
+
+def test_every_method_is_registered_with_its_name():
+    for name in ("heuristic", "no-adaptation", "adadexgrasp", "resample-cl", "intuitive-closed-loop", "analytic",
+                 "diffuser", "diffuser-vt", "ppo", "ablation-cid-generation", "ablation-cid-adaptation",
+                 "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
+                 "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation"):
+        assert METHODS[name].name == name
+    with pytest.raises(NotImplementedError, match="not implemented"):
+        check_method("diffuser", MethodContext())
+    with pytest.raises(MethodError, match="unknown method 'adadex'.*adadexgrasp"):
+        check_method("adadex", MethodContext())
+
+
+def test_missing_weights_name_the_train_command(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(MethodError, match=r"python -m adadex_drake\.train"):
+        check_method("adadexgrasp", MethodContext(weights=str(empty)))
+    check_method("heuristic", MethodContext(weights=str(empty)))  # needs none
+    weights = _tiny_weights(tmp_path / "run")
+    check_method("adadexgrasp", MethodContext(weights=str(weights)))
+    with pytest.raises(MethodError, match=r"classifier-no_tactile.*train all --ablation no_tactile"):
+        check_method("ablation-no-tactile", MethodContext(weights=str(weights)))
+
+
+def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
+    from adadex_drake.scenario import load_scenario
+    from adadex_drake.systems.grasp_refinement import GraspRefinement
+    weights = _tiny_weights(tmp_path / "run", ablations=("object_only",))
+    ctx = MethodContext(weights=str(weights), seed=5, tau=0.6, max_iterations=3)
+    scenario = load_scenario()
+    open_loop = build_method("no-adaptation", ctx, scenario)
+    assert open_loop.refinement is None and open_loop.proposer.GetOutputPort("target_grasp").size() == 29
+    ada = build_method("adadexgrasp", ctx, scenario)
+    assert isinstance(ada.refinement, GraspRefinement)
+    assert (ada.refinement.config.tau, ada.refinement.config.max_iterations, ada.refinement.config.seed) == (0.6, 3, 5)
+    abl = build_method("ablation-object-only", ctx, scenario)
+    assert abl.refinement.judge.model.config["use_hand_cloud"] is False
+    assert isinstance(build_method("resample-cl", ctx, scenario).refinement.corrector, ResampleCorrector)
+    intuitive = build_method("intuitive-closed-loop", ctx, scenario)
+    assert isinstance(intuitive.refinement.judge, ContactCountJudge)
+
+
+# ---- baselines ----------------------------------------------------------------------------------------
+def _p_vt(active_pads, n=200, seed=0):
+    """A P_vt (n, 13) on a 6 cm box around the origin of C, with the given pads touching."""
+    rng = np.random.default_rng(seed)
+    p = np.zeros((n, 13), dtype=np.float32)
+    p[:, :3] = rng.uniform(-0.03, 0.03, (n, 3))
+    p[:, 3:6] = 0.5
+    c = np.zeros(6)
+    for i, pad in enumerate(active_pads):
+        p[10 * i:10 * i + 5, 6] = pad
+        c[pad - 1] = 0.3 + 0.1 * i
+    p[p[:, 6] > 0, 7:13] = c
+    return p
+
+
+def test_contact_count_judge_needs_two_pads_and_the_thumb():
+    judge = ContactCountJudge()
+    state = HandState(np.zeros(3), [1, 0, 0, 0], np.zeros(22))
+    assert judge.probability(_p_vt([1, 5]), None, state) == 1.0
+    assert judge.probability(_p_vt([1, 2, 3]), None, state) == 0.0  # no thumb
+    assert judge.probability(_p_vt([5]), None, state) == 0.0  # thumb alone
+    assert judge.probability(_p_vt([]), None, state) == 0.0
+    np.testing.assert_array_equal(pads_in_contact(_p_vt([2, 6])), [0, 1, 0, 0, 0, 1])
+
+
+def test_intuitive_corrector_flexes_the_fingers_of_pads_without_contact():
+    corrector = MoveCloserCorrector(flexion_step=0.1, palm_step=0.01)
+    j = np.full(22, 0.2)
+    j[NAMES.index("FFJ1")] = 1.55  # near its 1.5708 upper limit: clamped, not pushed past it
+    target = HandState([0.0, 0.12, 0.02], [0.7071068, 0.7071068, 0.0, 0.0], j)
+    new = corrector.propose(_p_vt([1, 5]), None, target, target)  # FF and TH touch; MF, RF, LF do not
+    dj = new.j - target.j
+    for pad, joints in FLEXION_JOINTS.items():
+        for name in joints:
+            i = NAMES.index(name)
+            if pad in (1, 5):
+                assert dj[i] == 0.0, name
+            else:
+                assert dj[i] == pytest.approx(0.1), name
+    others = [i for i, n in enumerate(NAMES) if not any(n in js for js in FLEXION_JOINTS.values())]
+    assert np.all(dj[others] == 0.0)  # abduction, LFJ5, THJ5/4/3 untouched
+    # The palm moves 1 cm, towards the object: its palm pad ends closer to the cloud's centroid.
+    assert np.linalg.norm(new.p - target.p) == pytest.approx(0.01)
+    palm = np.asarray(SPEC.pad(6).xyz)
+    dist = [np.linalg.norm(s.p + s.X_AP().rotation().matrix() @ palm - _p_vt([1, 5])[:, :3].mean(0))
+            for s in (target, new)]
+    assert dist[1] == pytest.approx(dist[0] - 0.01, abs=1e-6)
+    np.testing.assert_allclose(new.q, target.q)
+    # Nothing touching: every finger flexes; FFJ1 stops at its limit.
+    all_open = corrector.propose(_p_vt([]), None, target, target)
+    assert all_open.j[NAMES.index("FFJ1")] == pytest.approx(SPEC.upper_limits()[NAMES.index("FFJ1")])
+    assert all_open.j[NAMES.index("THJ2")] == pytest.approx(0.3)
+
+
+def test_resample_corrector_draws_a_new_reproducible_grasp(tmp_path):
+    from adadex_drake.models.pretrained import load_models
+    models = load_models(_tiny_weights(tmp_path / "run"), names=("cmap", "pose"))
+    pvt = _p_vt([1, 5], n=1024)
+    s = HandState([0.0, 0.1, 0.05], [1, 0, 0, 0], np.full(22, 0.3))
+    a = ResampleCorrector(models.contact_map, models.pose, seed=1).propose(pvt, None, s, s)
+    b = ResampleCorrector(models.contact_map, models.pose, seed=1).propose(pvt, None, s, s)
+    c = ResampleCorrector(models.contact_map, models.pose, seed=2).propose(pvt, None, s, s)
+    np.testing.assert_allclose(a.to_vector(), b.to_vector())
+    assert not np.allclose(a.to_vector(), c.to_vector())  # deterministic model: the perturbed cloud differs
+    assert np.all(a.j >= SPEC.lower_limits() - 1e-12) and np.all(a.j <= SPEC.upper_limits() + 1e-12)
+
+
+def test_dense_p_vt_recovers_pad_forces_from_intensities():
+    p = _p_vt([1, 5])
+    d = dense_p_vt(p, saturation_force=10.0)
+    assert d.shape == (len(p), 8)
+    np.testing.assert_allclose(d[p[:, 6] == 1, 7], 3.0, atol=1e-5)  # c_FF = 0.3 -> 3 N
+    np.testing.assert_allclose(d[p[:, 6] == 5, 7], 4.0, atol=1e-5)
+    assert np.all(d[p[:, 6] == 0, 7] == 0.0)
+
+
+def test_summary_counts_refinement_and_gain():
+    recs = []
+    for i in range(10):
+        recs.append(dict(method="no-adaptation", split="seen", category="box", object="box_00", trial=i,
+                         success=i < 6, reason="" if i < 6 else "object not lifted (rose 0.0 m)"))
+        it = 0 if i < 6 else (1 if i < 8 else 5)
+        recs.append(dict(method="adadexgrasp", split="seen", category="box", object="box_00", trial=i,
+                         success=i < 9, closed_loop=True, iterations=it, reason=""))
+    res = summarize(recs, {"methods": ["no-adaptation", "adadexgrasp"]})
+    s = res["success"]["adadexgrasp"]["seen"]
+    assert (s["n"], s["successes"]) == (10, 9) and s["lo"] == pytest.approx(wilson_interval(9, 10)[0])
+    r = res["refinement"]["adadexgrasp"]
+    assert r["triggered"] == 4 and r["triggered_fraction"] == pytest.approx(0.4)
+    assert r["iterations_to_success"] == {"1": 2, "5": 1} and r["triggered_success_within_3"] == 2
+    g = res["gain_adadexgrasp_over_no_adaptation"]["seen"]
+    assert g["gain_points"] == pytest.approx(30) and (g["only_a"], g["only_b"]) == (3, 0)
+    assert g["paper_gain_points"] == 10
+
+
+# ---- a tiny real evaluation through the CLI -------------------------------------------------------
+def _cli(*args, timeout=110):
+    return subprocess.run([sys.executable, "-m", "adadex_drake.evaluate", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=Path(__file__).resolve().parents[1])
+
+
+@pytest.fixture(scope="module")
+def heuristic_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "heuristic"
+    args = ("--method", "heuristic", "--objects", "box_00", "--trials-per-object", "2", "--workers", "1",
+            "--seed", "3", "--out", str(out))
+    proc = _cli(*args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, args, proc
+
+
+def test_cli_writes_trials_and_the_report(heuristic_run):
+    out, _, proc = heuristic_run
+    recs = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert [(r["method"], r["object"], r["trial"]) for r in recs] == [("heuristic", "box_00", 0),
+                                                                      ("heuristic", "box_00", 1)]
+    for r in recs:
+        assert r["error"] is None, r["error"]
+        assert r["seed"] == trial_seed(3, "box_00", r["trial"])
+        assert len(r["tactile_intensity"]) == 6 and r["object_size"] == pytest.approx(0.10, abs=1e-6)
+        assert r["sim_time"] > 1.0 and r["wall_time"] > 0 and r["timeline"][0][0] == "reach"
+        assert r["iterations"] is None and r["closed_loop"] is False
+    res = json.loads((out / "results.json").read_text())
+    s = res["success"]["heuristic"]["seen"]
+    k = sum(r["success"] for r in recs)
+    assert (s["n"], s["successes"]) == (2, k)
+    assert s["lo"] == pytest.approx(wilson_interval(k, 2)[0]) and s["hi"] == pytest.approx(wilson_interval(k, 2)[1])
+    assert res["seed"] == 3 and res["versions"]["drake"] and res["git_revision"]
+    md = (out / "results.md").read_text()
+    assert "| Method | Seen Objects | Unseen Objects | Unseen Categories |" in md and "| heuristic |" in md
+    assert "+10" in md or "paper: +10 / +4 / +24" in md
+    assert "level,group,method,n,successes" in (out / "results.csv").read_text()
+    for png in ("success_by_split.png", "refinement.png", "tactile.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_resumes_after_a_truncated_line_without_rerunning_finished_trials(heuristic_run):
+    out, args, _ = heuristic_run
+    log = out / "trials.jsonl"
+    lines = log.read_text().splitlines(keepends=True)
+    first = json.loads(lines[0])
+    log.write_text(lines[0] + lines[1][: len(lines[1]) // 2])  # the second trial was being written
+    proc = _cli(*args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1 already done, 1 to run" in proc.stdout
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["trial"] for r in recs] == [0, 1]
+    assert recs[0] == first  # not rerun
+    proc = _cli(*args)  # everything done: nothing runs, the report is rebuilt
+    assert proc.returncode == 0 and "0 to run" in proc.stdout
+    assert len(log.read_text().splitlines()) == 2
+    # Resuming with other settings (another seed) is refused.
+    proc = _cli(*[a if a != "3" else "4" for a in args])
+    assert proc.returncode == 2 and "seed" in proc.stderr
+
+
+def test_cli_rejects_unknown_methods_and_missing_weights(tmp_path, capsys):
+    from adadex_drake.evaluate import main
+    assert main(["--method", "heuristic,grasp-everything", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown method 'grasp-everything'" in capsys.readouterr().err
+    empty = tmp_path / "w"
+    empty.mkdir()
+    assert main(["--method", "no-adaptation", "--weights", str(empty), "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "python -m adadex_drake.train" in err and "'cmap'" in err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # failed before creating anything
