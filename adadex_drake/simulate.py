@@ -1,12 +1,15 @@
 """Run one grasp episode in the Drake grasp station.
 
-    python -m adadex_drake.simulate                       # default object (box_00), hydroelastic contact
+    python -m adadex_drake.simulate                       # box_00, learned closed loop (shipped weights)
+    python -m adadex_drake.simulate --method heuristic    # any method of `python -m adadex_drake.evaluate --list-methods`
     python -m adadex_drake.simulate --object cylinder_03 --seed 4 --contact point
     python -m adadex_drake.simulate --object my_mug.obj --scale 0.001 --meshcat
     python -m adadex_drake.simulate --record episode.html
     python -m adadex_drake.simulate --list-objects
 
-Prints the stage timeline, the tactile reading per pad at the pre-lift moment and the outcome; the last
+The default method is `adadexgrasp`: contact map -> grasp pose -> execute -> classify the grasp from touch;
+if p < 0.5 adapt it (at most 5 times) -> lift. Prints the stage timeline, the closed loop's y_k per
+iteration, the tactile reading per pad at the first pre-lift moment and the outcome; the last
 line is `result: success` or `result: failure: <reason>`. Exit status 0 on success, 1 on failure, 2 on
 bad input.
 """
@@ -30,6 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--push-test", action="store_true",
                    help="after the hold, push the object with 1 g along +-x, +-y, +-z (stricter peer protocol)")
     p.add_argument("--list-objects", action="store_true", help="print split, category, name of every object")
+    p.add_argument("--method", default="adadexgrasp", help="grasp method (default adadexgrasp: the learned closed loop)")
+    p.add_argument("--weights", default=None, help="folder of trained models (default: the shipped weights)")
+    p.add_argument("--max-sim-time", type=float, default=40.0, help="s; five re-grasps need ~30 s")
     p.add_argument("--hardware", action="store_true", help="drive a real hand over LCM (not available yet)")
     return p
 
@@ -75,15 +81,27 @@ def main(argv: list[str] | None = None) -> int:
     from adadex_drake.objects import MeshImportError, MissingDependencyError
     from adadex_drake.objects.registry import UnknownObjectError
 
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.methods import MethodContext, MethodError, build_method
+    from adadex_drake.models.checkpoints import CheckpointError
+
     try:
-        result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test)
-    except (MeshImportError, UnknownObjectError, MissingDependencyError, FileNotFoundError) as e:
+        parts = build_method(args.method, MethodContext(weights=args.weights, seed=args.seed), scenario)
+        pipeline = MakeGraspPipeline(scenario, meshcat, proposer=parts.proposer, refinement=parts.refinement)
+        print(f"method {args.method}")
+        result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test,
+                             pipeline=pipeline, max_sim_time=args.max_sim_time)
+    except (MeshImportError, UnknownObjectError, MissingDependencyError, FileNotFoundError, MethodError,
+            CheckpointError, NotImplementedError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print("stage timeline (s):")
     for stage, t in result.timeline:
         print(f"  {t:6.2f}  {stage}")
-    print("tactile at pre-lift (pad: force N, intensity):")
+    if "probabilities" in result.extras:
+        probs = ", ".join(f"{p:.2f}" for p in result.extras["probabilities"])
+        print(f"closed loop: {result.extras['iterations']} correction(s); classifier y_k = [{probs}]")
+    print("tactile at the first pre-lift (pad: force N, intensity):")
     for pad, f, c in zip(shadow_hand_spec().pad_names(), result.tactile_force, result.tactile_intensity):
         print(f"  {pad:>4}: {f:6.2f} N  {c:4.2f}")
     print(f"object rise {result.object_rise:.3f} m, slip in hand during hold {result.slip * 100:.2f} cm")

@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.geometry import Meshcat, Rgba, Sphere
+from pydrake.geometry import Box, Meshcat, Rgba, Sphere
 from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import ExternallyAppliedSpatialForce
@@ -89,6 +89,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
         # Look at the table from the front-left, close enough to see the fingers.
         meshcat.SetCameraPose([-0.45, 0.35, 0.45], [0.0, 0.0, 0.12])
         _draw_cloud(meshcat, station, st_ctx)
+        _draw_predicted_contact_map(meshcat, pipeline, ctx, station, st_ctx)
         if record:
             meshcat.StartRecording(set_visualizations_while_recording=False)
 
@@ -99,16 +100,20 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     marks: dict[str, tuple[float, RigidTransform]] = {}
     tactile = (np.zeros(6), np.zeros(6))
     step = 0.05
+    drawn_prelifts = 0
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
         status = status_port.Eval(seq_ctx)
         mode = status.mode
+        prelifts = sum(1 for stage, _ in status.timeline if stage == "pre_lift")
+        if meshcat is not None and prelifts > drawn_prelifts and mode in (Mode.PRE_LIFT, Mode.LIFT, Mode.RELEASE):
+            drawn_prelifts = prelifts  # every iteration of the closed loop: P_vt and the classifier's y_k
+            _draw_touch(meshcat, station, st_ctx, scenario)
+            _draw_probability(meshcat, pipeline, ctx)
         if mode in (Mode.PRE_LIFT, Mode.LIFT) and "pre_lift" not in marks:
             marks["pre_lift"] = (ctx.get_time(), _X_PO(station, st_ctx))
             tactile = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
                        station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
-            if meshcat is not None:
-                _draw_touch(meshcat, station, st_ctx, scenario)
         if mode == Mode.HOLD and "hold" not in marks:
             marks["hold"] = (ctx.get_time(), _X_PO(station, st_ctx))
         if mode in (Mode.DONE, Mode.FAILED):
@@ -182,6 +187,35 @@ def push_test_reason(simulator: Simulator, station, st_ctx, criteria: SuccessCri
             port.FixValue(st_ctx, [])
             simulator.AdvanceTo(ctx.get_time() + criteria.push_rest)
     return ""
+
+
+def _draw_predicted_contact_map(meshcat: Meshcat, pipeline: GraspPipeline, ctx, station, st_ctx) -> None:
+    """Before the reach: the object cloud coloured by the predicted contact map (learned proposers)."""
+    proposer = pipeline.proposer
+    if not proposer.HasOutputPort("contact_map.labels"):
+        return
+    labels = np.asarray(proposer.GetOutputPort("contact_map.labels").Eval(proposer.GetMyContextFromRoot(ctx)))
+    xyz, _ = point_cloud_to_numpy(station.GetOutputPort("object.point_cloud").Eval(st_ctx))
+    if len(labels) != len(xyz) or len(xyz) == 0:
+        return
+    colours = np.array([PAD_COLOURS[int(k)] for k in labels])
+    meshcat.SetObject("/perception/predicted_contact_map", numpy_to_point_cloud(xyz, colours),
+                      point_size=0.005)
+
+
+def _draw_probability(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
+    """The classifier's latest y_k as a bar beside the table: height y_k x 10 cm, red below tau, green above."""
+    ref = pipeline.refinement
+    if ref is None:
+        return
+    probs = ref.get_probabilities_output_port().Eval(ref.GetMyContextFromRoot(ctx))
+    if not len(probs):
+        return
+    y = float(probs[-1])
+    tau = getattr(getattr(ref, "config", None), "tau", 0.5)
+    colour = Rgba(0.2, 0.8, 0.2, 0.9) if y > tau else Rgba(0.9, 0.2, 0.2, 0.9)
+    meshcat.SetObject("/refinement/probability", Box(0.02, 0.02, max(0.1 * y, 1e-3)), colour)
+    meshcat.SetTransform("/refinement/probability", RigidTransform([0.25, -0.25, 0.05 * y]))
 
 
 def _draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:
