@@ -112,7 +112,7 @@ def test_pairs_pick_the_nearest_success_of_the_same_object():
     base = HandState([0.0, 0.0, 0.1], [1, 0, 0, 0], np.zeros(22)).to_vector()
     states = np.stack([base, base + np.r_[0.01, 0, 0, np.zeros(26)], base + np.r_[0.05, 0, 0, np.zeros(26)],
                        base + np.r_[0.002, 0, 0, np.zeros(26)]])
-    rows = {"state": states, "success": np.array([False, True, True, True])}
+    rows = {"state": states, "target": states, "success": np.array([False, True, True, True])}
     meta = [{"object": "a", "shard": "a0"}, {"object": "a", "shard": "a0"}, {"object": "a", "shard": "a0"},
             {"object": "b", "shard": "b0"}]  # the closest success (row 3) is another object
     attrs = {"a0": {"X_CO_rest": [0, 0, 0, 1, 0, 0, 0]}, "b0": {"X_CO_rest": [0, 0, 0, 1, 0, 0, 0]}}

@@ -55,9 +55,10 @@ def collection_sequencer() -> SequencerConfig:
 class CollectConfig:
     """What one shard does. Loaded from YAML with yaml_load_typed (see assets/collect/default.yaml)."""
 
-    attempts_per_shard: int = 20
+    # 25 attempts per placement amortise the station build and the camera render (~1.5 s per shard).
+    attempts_per_shard: int = 25
     heuristic_per_shard: int = 1
-    synthesis_per_shard: int = 9
+    synthesis_per_shard: int = 12
     synthesis_pool: int = 24  # candidates optimised per shard; the best pass the filter and are run
     max_penetration: float = 0.005  # m, synthesized candidates deeper in the object are not run
     max_contact_distance: float = 0.012  # m, mean pad-to-surface distance of the chosen pads
@@ -115,8 +116,12 @@ def provenance(seed: int, argv=None) -> dict:
     import torch
     import zarr
     try:
+        here = os.path.dirname(__file__)
         rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=os.path.dirname(__file__)).stdout.strip() or "unknown"
+                             cwd=here).stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=5, cwd=here).stdout.strip()
+        rev += "-dirty" if dirty and rev != "unknown" else ""
     except (OSError, subprocess.SubprocessError):
         rev = "unknown"
     return {"seed": seed, "command": " ".join(argv if argv is not None else sys.argv), "git_revision": rev,

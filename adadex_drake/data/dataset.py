@@ -4,7 +4,8 @@
   p_obj (N, 6) float32, contact_map (N,) int64, p_vt (N, 13) float32, hand_cloud (M, 4) float32,
   state (29,) float32, target (29,), force (6,), intensity (6,), success () float32, object_index () int64.
 `AdaptationPairDataset` items: p_vt_f, hand_cloud_f, state_f, state_s (the success in the failure's frame),
-  correction (28,), distance ().
+  correction (28,) from state_f to state_s, target_f (29,) the failure's commanded grasp, target_correction
+  (28,) between the commanded grasps, distance ().
 
 The store is read into memory once (a 5,000-attempt store is ~0.5 GB as float32 arrays).
 """
@@ -97,7 +98,7 @@ class GraspAttemptDataset(Dataset):
 class AdaptationPairDataset(Dataset):
     """(failure, nearest success) pairs of the chosen split and pair metric."""
 
-    FIELDS = ("p_vt", "hand_cloud", "state", "success")
+    FIELDS = ("p_vt", "hand_cloud", "state", "target", "success")
 
     def __init__(self, store, split: str = "train", *, metric: str = "combined", val_fraction: float = 0.2,
                  seed: int = 0):
@@ -116,6 +117,8 @@ class AdaptationPairDataset(Dataset):
             "state_f": torch.from_numpy(r["state"][f].astype(np.float32)),
             "state_s": torch.from_numpy(state_s.astype(np.float32)),
             "correction": torch.from_numpy(corr.astype(np.float32)),
+            "target_f": torch.from_numpy(r["target"][f].astype(np.float32)),
+            "target_correction": torch.from_numpy(pairs["target_correction"][keep].astype(np.float32)),
             "distance": torch.from_numpy(pairs["distance"][keep].astype(np.float32)),
         }
         self.success_rows = s

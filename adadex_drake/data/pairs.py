@@ -13,7 +13,8 @@ simulation knows it). The stored correction target is the success expressed in t
 the adapter sees the failure's P_vt in C and must output Δs in C.
 
 Layout: STORE/pairs/<metric>/ arrays `fail` (P,) and `success` (P,) row indices into the store's
-`read_all()` order, `distance` (P,), and `correction` (P, 28) = s^f.correction_to(s^s in C_f), written
+`read_all()` order, `distance` (P,), `correction` (P, 28) = s^f.correction_to(s^s in C_f) between the measured pre-lift
+states, and `target_correction` (P, 28), the same between the two attempts' commanded grasps; written
 atomically like shards; attrs record the shard list the rows refer to.
 """
 
@@ -60,7 +61,7 @@ def build_pairs(rows: dict, meta: list[dict], shard_attrs: dict[str, dict], mode
         states_O[i] = HandState.from_vector(rows["state"][i]).expressed_in(X_CO[m["shard"]].inverse()).to_vector()
     objects = np.array([m["object"] for m in meta])
     success = rows["success"].astype(bool)
-    fail_idx, succ_idx, dist, corr = [], [], [], []
+    fail_idx, succ_idx, dist, corr, tcorr = [], [], [], [], []
     for obj in np.unique(objects):
         f = np.flatnonzero((objects == obj) & ~success)
         s = np.flatnonzero((objects == obj) & success)
@@ -78,15 +79,20 @@ def build_pairs(rows: dict, meta: list[dict], shard_attrs: dict[str, dict], mode
             succ_idx.append(si)
             dist.append(d[k, nearest[k]])
             corr.append(s_f.correction_to(s_s))
+            if "target" in rows:  # the same pair between the commanded grasps
+                t_s = HandState.from_vector(rows["target"][si]).expressed_in(X_CfCs)
+                tcorr.append(HandState.from_vector(rows["target"][fi]).correction_to(t_s))
     return {"fail": np.asarray(fail_idx, dtype=np.int64), "success": np.asarray(succ_idx, dtype=np.int64),
             "distance": np.asarray(dist, dtype=np.float64),
-            "correction": np.asarray(corr, dtype=np.float64).reshape(-1, CORRECTION_DIM)}
+            "correction": np.asarray(corr, dtype=np.float64).reshape(-1, CORRECTION_DIM),
+            "target_correction": np.asarray(tcorr if tcorr else np.zeros((0, CORRECTION_DIM)),
+                                            dtype=np.float64).reshape(-1, CORRECTION_DIM)}
 
 
 def write_pairs(store: AttemptStore, mode: str = "combined") -> dict:
     """Builds the pairs of `mode` over the whole store and writes STORE/pairs/<mode> atomically."""
     shard_attrs = store.finished_shards(repair=False)
-    rows, meta = store.read_all(fields=["state", "success"])
+    rows, meta = store.read_all(fields=["state", "target", "success"])
     pairs = build_pairs(rows, meta, shard_attrs, mode)
     base = store.path / "pairs"
     if not (base / "zarr.json").exists():
@@ -118,7 +124,7 @@ def read_pairs(store: AttemptStore, mode: str = "combined") -> dict:
     shards = sorted(store.finished_shards(repair=False))
     if list(group.attrs["shards"]) != shards:
         raise ValueError(f"{path} was built for another shard set; rebuild it with `collect pairs`")
-    return {k: np.asarray(group[k][...]) for k in ("fail", "success", "distance", "correction")}
+    return {k: np.asarray(group[k][...]) for k in ("fail", "success", "distance", "correction", "target_correction")}
 
 
 __all__ = ["METRICS", "build_pairs", "pairwise_distance", "read_pairs", "write_pairs"]

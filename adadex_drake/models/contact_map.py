@@ -9,9 +9,9 @@ Loss: class-weighted cross-entropy (paper Eq. 4) against the contact map of a *s
 present). Contact points are rare (a few % of the cloud), so classes are weighted:
 
 - by default w_0 = 1 for "no contact" and w_c = ``contact_weight`` (5) for every pad;
-- after `set_class_weights_from_counts(counts)` (per-class point counts over the training set), inverse
-  square-root frequency w_c ∝ 1 / sqrt(freq_c), scaled so that the frequency-weighted mean weight is 1
-  (classes never seen get the largest seen weight).
+- after `set_class_weights_from_counts(counts, power=1)` (per-class point counts over the training set),
+  w_c ∝ freq_c^-power, inverse frequency by default (1/sqrt collapsed to "no contact", see the method),
+  scaled so that the frequency-weighted mean weight is 1 (classes never seen get the largest seen weight).
 
 The weights are a buffer (``stat_class_weights``), saved with the checkpoint.
 """
@@ -32,15 +32,15 @@ from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, Point
 __all__ = ["ContactMapModel", "inverse_sqrt_class_weights"]
 
 
-def inverse_sqrt_class_weights(counts: Sequence[float]) -> np.ndarray:
-    """Class weights w_c ∝ 1/sqrt(freq_c), normalised so that sum_c freq_c w_c = 1."""
+def inverse_sqrt_class_weights(counts: Sequence[float], power: float = 0.5) -> np.ndarray:
+    """Class weights w_c ∝ freq_c^-power (default 1/sqrt), normalised so that sum_c freq_c w_c = 1."""
     counts = np.asarray(counts, dtype=float)
     if counts.ndim != 1 or np.any(counts < 0) or counts.sum() <= 0:
         raise ValueError(f"class counts must be non-negative with a positive sum, got {counts}")
     freq = counts / counts.sum()
     seen = freq > 0
     w = np.zeros_like(freq)
-    w[seen] = 1.0 / np.sqrt(freq[seen])
+    w[seen] = freq[seen] ** -float(power)
     w = w / float(np.sum(freq * w))
     w[~seen] = w[seen].max()
     return w
@@ -81,9 +81,13 @@ class ContactMapModel(GraspModel):
     def feature_layout(self) -> dict[str, list[str]]:
         return {"p_obj": list(P_OBJ_COLUMNS)}
 
-    def set_class_weights_from_counts(self, counts: Sequence[float]) -> None:
-        """Inverse-sqrt-frequency weights from per-class point counts (length num_classes)."""
-        w = inverse_sqrt_class_weights(counts)
+    def set_class_weights_from_counts(self, counts: Sequence[float], power: float = 1.0) -> None:
+        """Inverse-frequency weights (freq^-power) from per-class point counts (length num_classes).
+
+        Power 1 (plain inverse frequency): in the seen-split store ~93% of points touch nothing and each pad
+        labels ~1%; with 1/sqrt weights (a pad point worth ~10 background points) training collapsed to
+        "no contact everywhere" within two epochs (contact IoU 0), with inverse frequency it does not."""
+        w = inverse_sqrt_class_weights(counts, power)
         if len(w) != self.num_classes:
             raise ValueError(f"need {self.num_classes} class counts, got {len(w)}")
         self.stat_class_weights.copy_(torch.as_tensor(w, dtype=torch.float32))
