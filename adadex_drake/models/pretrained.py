@@ -48,3 +48,20 @@ def load_models(folder=None, *, names=("cmap", "pose", "classifier", "adapter"))
         loaded[name] = load_checkpoint(path, expected_kind=KINDS[name], num_points=NUM_OBJECT_POINTS)
     return GraspModels(contact_map=loaded.get("cmap"), pose=loaded.get("pose"),
                        classifier=loaded.get("classifier"), adapter=loaded.get("adapter"))
+
+
+def export_weights(run_dir, out_dir=None, *, names=("cmap", "pose", "classifier", "adapter")) -> list[Path]:
+    """Copies a training run's best checkpoints to a flat weights folder (default: the shipped one),
+    re-saved so each JSON names its own weights file; training info and metrics are kept."""
+    from adadex_drake.models.checkpoints import save_checkpoint
+
+    run_dir = Path(run_dir)
+    out_dir = Path(out_dir) if out_dir else shipped_weights_dir()
+    written = []
+    for name in names:
+        model = load_checkpoint(_checkpoint(run_dir, name), expected_kind=KINDS[name])
+        meta = model.checkpoint_meta
+        written.append(save_checkpoint(model, out_dir / name, config={**meta.get("training", {}),
+                                                                      "exported_from": str(run_dir / name)},
+                                       metrics=meta.get("metrics", {})))
+    return written
