@@ -5,12 +5,11 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_shard, run_tasks
+from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_tasks
 from adadex_drake.data.dataset import AdaptationPairDataset, GraspAttemptDataset, validation_objects
 from adadex_drake.data.executor import AttemptExecutor
 from adadex_drake.data.pairs import build_pairs, pairwise_distance, write_pairs

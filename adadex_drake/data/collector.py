@@ -34,7 +34,7 @@ from adadex_drake.data.schema import FIELDS, NUM_HAND_POINTS, NUM_OBJECT_POINTS,
 from adadex_drake.data.store import AttemptStore, shard_name
 from adadex_drake.hand.state import HandState
 from adadex_drake.data.synthesis import GraspSynthesizer, SynthesisConfig
-from adadex_drake.objects.registry import get_object, list_objects
+from adadex_drake.objects.registry import get_object
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import SequencerConfig

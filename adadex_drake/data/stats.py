@@ -2,12 +2,11 @@
 average intensity and number of contacted pads, successes vs failures)."""
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from adadex_drake.atomic_io import save_figure_atomic, write_text_atomic
 from adadex_drake.data.schema import SOURCE_NAMES
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.spec import shadow_hand_spec
@@ -67,13 +66,6 @@ def format_stats(s: dict) -> str:
     return "\n".join(lines)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def write_report(store: AttemptStore, out_dir=None) -> tuple[dict, list[Path]]:
     """Writes stats.json and PNG plots to `out_dir` (default STORE/stats); returns (stats, files)."""
     import matplotlib
@@ -84,7 +76,7 @@ def write_report(store: AttemptStore, out_dir=None) -> tuple[dict, list[Path]]:
     out = Path(out_dir or store.path / "stats")
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "stats.json"]
-    _atomic_write(files[0], json.dumps(s, indent=2).encode())
+    write_text_atomic(files[0], json.dumps(s, indent=2))
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     cats = list(s["per_category"])
@@ -108,10 +100,6 @@ def write_report(store: AttemptStore, out_dir=None) -> tuple[dict, list[Path]]:
     axes[2].set_title("contacted pads")
     axes[2].legend()
     fig.tight_layout()
-    png = out / "stats.png"
-    tmp = out / ".stats.tmp.png"
-    fig.savefig(tmp, dpi=110)
+    files.append(save_figure_atomic(fig, out / "stats.png"))
     plt.close(fig)
-    os.replace(tmp, png)
-    files.append(png)
     return s, files

@@ -25,7 +25,6 @@ import math
 import os
 import socket
 import sys
-import tempfile
 import time
 import traceback
 import zlib
@@ -37,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from adadex_drake.eval.methods import MethodContext
+from adadex_drake.atomic_io import write_text_atomic
 
 __all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "json_safe", "plan_trials",
            "resolve_objects", "run_trial", "run_trials", "trial_seed", "write_json_atomic", "write_text_atomic"]
@@ -52,29 +52,7 @@ def trial_seed(seed: int, object_key: str, trial_index: int) -> int:
     return int(ss.generate_state(2, np.uint32).astype(np.uint64).view(np.uint64)[0] >> np.uint64(1))
 
 
-# ---- atomic files -----------------------------------------------------------------------------------
-def write_bytes_atomic(path: Path, data: bytes) -> Path:
-    """Writes `data` to a temporary file next to `path`, fsyncs it, then os.replace()s it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def write_text_atomic(path: Path, text: str) -> Path:
-    return write_bytes_atomic(path, text.encode())
-
+# ---- atomic files: adadex_drake.atomic_io ------------------------------------------------------
 
 def json_safe(x):
     """NaN / inf -> None, numpy -> Python, tuples -> lists, recursively (strict JSON)."""

@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from adadex_drake.eval.protocol import TrialLog, write_bytes_atomic, write_json_atomic, write_text_atomic
+from adadex_drake.atomic_io import write_bytes_atomic, write_text_atomic
+from adadex_drake.eval.protocol import TrialLog, write_json_atomic
 
 __all__ = ["PAPER_GAIN", "SPLIT_COLUMNS", "git_revision", "summarize", "wilson_interval", "write_report"]
 

@@ -19,13 +19,13 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from adadex_drake.atomic_io import atomic_path
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models import adapter, classifier, contact_map, image_classifier, pose_generator  # noqa: F401
 from adadex_drake.models.common import MODEL_REGISTRY, GraspModel
@@ -77,16 +77,9 @@ def _sha256(path: Path) -> str:
 
 
 def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; checkpoints are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """`write(tmp_path)` then publish atomically (adadex_drake.atomic_io)."""
+    with atomic_path(path) as tmp:
+        write(str(tmp))
 
 
 def save_checkpoint(model: GraspModel, path_dir_or_prefix: str | os.PathLike, config: dict | None = None,

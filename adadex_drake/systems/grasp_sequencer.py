@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, HandState
@@ -236,7 +236,6 @@ class GraspSequencer(LeafSystem):
         t = context.get_time()
         memory: _Memory = copy.deepcopy(self._memory(context))
         desired = HandState.from_vector(context.get_discrete_state(self._desired_index).get_value())
-        cfg = self.config
         mode = memory.status.mode
 
         if mode == Mode.IDLE:

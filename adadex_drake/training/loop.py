@@ -34,7 +34,6 @@ import os
 import platform
 import random
 import subprocess
-import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -44,6 +43,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from adadex_drake.atomic_io import atomic_path
 from adadex_drake.models.checkpoints import save_checkpoint
 from adadex_drake.training.errors import DataError, RunMismatchError, TrainingError
 from adadex_drake.training.metrics import plot_curves
@@ -78,18 +78,9 @@ def versions() -> dict[str, str]:
 
 # ---- atomic files ------------------------------------------------------------------------------------
 def _atomic(path: Path, write, mode: str = "w") -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Writes through `write(file)` atomically (adadex_drake.atomic_io)."""
+    with atomic_path(path) as tmp, open(tmp, mode) as f:
+        write(f)
 
 
 def _json_safe(x):

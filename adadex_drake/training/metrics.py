@@ -13,12 +13,12 @@ States are s = [p (3, m), q (4, w x y z), j (22, rad)], batched (B, 29) tensors.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from adadex_drake.atomic_io import save_figure_atomic
 
 __all__ = ["auroc", "confusion_matrix", "iou_metrics", "mean_quaternion", "plot_curves", "plot_reliability",
            "quat_angle", "state_errors"]
@@ -105,17 +105,7 @@ def _save_figure(fig, path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    save_figure_atomic(fig, path)
 
 
 def _finite(v) -> float:
