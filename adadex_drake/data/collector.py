@@ -32,10 +32,11 @@ from adadex_drake.data.candidates import PerturbationConfig, perturb, states_to_
 from adadex_drake.data.executor import AttemptExecutor, AttemptRecord, Unreachable
 from adadex_drake.data.schema import FIELDS, NUM_HAND_POINTS, NUM_OBJECT_POINTS, SOURCES
 from adadex_drake.data.store import AttemptStore, shard_name
-from adadex_drake.hand.state import HandState
 from adadex_drake.data.synthesis import GraspSynthesizer, SynthesisConfig
+from adadex_drake.hand.state import HandState
 from adadex_drake.objects.registry import get_object
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+from adadex_drake.ray_tasks import run_on_ray
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import SequencerConfig
 
@@ -279,23 +280,7 @@ def _run_on_ray(tasks: list[ShardTask], address: str):
     """The same `run_shard` as Ray tasks on an existing cluster (`address`), or a local one ("local").
 
     The store path must be on a filesystem every Ray node sees (the shard is written by the worker)."""
-    import ray
-    if not ray.is_initialized():
-        if address == "local":
-            ray.init(include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(_ray_shard)
-    pending = [remote.remote(t) for t in tasks]
-    try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                yield ray.get(ref)
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref)
-        raise
+    yield from run_on_ray(_ray_shard, tasks, address)
 
 
 def _ray_shard(task: ShardTask) -> ShardSummary:

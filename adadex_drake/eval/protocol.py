@@ -37,6 +37,7 @@ import numpy as np
 
 from adadex_drake.eval.methods import MethodContext
 from adadex_drake.atomic_io import write_text_atomic
+from adadex_drake.ray_tasks import run_on_ray
 
 __all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "json_safe", "plan_trials",
            "resolve_objects", "run_trial", "run_trials", "trial_seed", "write_json_atomic", "write_text_atomic"]
@@ -333,24 +334,7 @@ def _ray_trial(task: TrialTask) -> dict:
 def _run_on_ray(tasks: list[TrialTask], address: str, workers: int):
     """The same `run_trial` as Ray tasks on a cluster (`address`) or a local one ("local": bound to
     127.0.0.1, no dashboard, `workers` CPUs)."""
-    import ray
-    if not ray.is_initialized():
-        if address == "local":
-            ray.init(include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False,
-                     num_cpus=max(1, workers))
-        else:
-            ray.init(address=address, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(_ray_trial)
-    pending = [remote.remote(t) for t in tasks]
-    try:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                yield ray.get(ref)
-    except BaseException:
-        for ref in pending:
-            ray.cancel(ref)
-        raise
+    yield from run_on_ray(_ray_trial, tasks, address, local_cpus=workers)
 
 
 # ---- the run's configuration ------------------------------------------------------------------------
