@@ -6,8 +6,9 @@ are cancelled.
 """
 
 
-def run_on_ray(fn, tasks, address: str, *, local_cpus: int | None = None):
-    """Yields fn(task) for every task, each a Ray task with one CPU."""
+def run_on_ray(fn, tasks, address: str, *, local_cpus: int | None = None, max_calls: int = 0):
+    """Yields fn(task) for every task, each a Ray task with one CPU; `max_calls` > 0 replaces a Ray
+    worker process after that many tasks (bounds memory that tasks leave behind)."""
     import ray
     if not ray.is_initialized():
         if address == "local":
@@ -15,7 +16,7 @@ def run_on_ray(fn, tasks, address: str, *, local_cpus: int | None = None):
             ray.init(include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, **extra)
         else:
             ray.init(address=address, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(fn)
+    remote = ray.remote(num_cpus=1, max_calls=max_calls)(fn)
     pending = [remote.remote(t) for t in tasks]
     try:
         while pending:

@@ -248,6 +248,9 @@ def plan_tasks(store_path: str, objects: list[str], attempts_per_object: int, se
             for k in range(shards) for obj in objects]
 
 
+SHARDS_PER_WORKER = 20
+
+
 def _worker_init():
     # One thread per worker: the workers are the parallelism; BLAS/torch threads would oversubscribe.
     import torch
@@ -265,7 +268,11 @@ def run_tasks(tasks: list[ShardTask], *, workers: int = 1, ray_address: str | No
             yield run_shard(t)
         return
     # spawn, not fork: Drake, VTK and torch hold threads and GL state that do not survive a fork.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init) as pool:
+    # Each shard's station leaves ~30 MB behind in the process (measured: RSS 743 -> 893 MB over 6 shards;
+    # not freed by gc, likely render-engine state), so workers are replaced every SHARDS_PER_WORKER
+    # shards: memory stays bounded for ~5 s of start-up per 20 shards.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                             max_tasks_per_child=SHARDS_PER_WORKER) as pool:
         futures = [pool.submit(run_shard, t) for t in tasks]
         try:
             for f in as_completed(futures):
@@ -280,7 +287,7 @@ def _run_on_ray(tasks: list[ShardTask], address: str):
     """The same `run_shard` as Ray tasks on an existing cluster (`address`), or a local one ("local").
 
     The store path must be on a filesystem every Ray node sees (the shard is written by the worker)."""
-    yield from run_on_ray(_ray_shard, tasks, address)
+    yield from run_on_ray(_ray_shard, tasks, address, max_calls=SHARDS_PER_WORKER)
 
 
 def _ray_shard(task: ShardTask) -> ShardSummary:
