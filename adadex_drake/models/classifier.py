@@ -27,7 +27,8 @@ from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models.common import (HAND_CLOUD_COLUMNS, GraspModel, HandCloudFeatures, StateFeatures,
-                                        TactileCloudFeatures, default_joint_limits, register_model, sa_to_json)
+                                        TactileCloudFeatures, default_joint_limits, register_model, sa_to_json,
+                                        success_bce_loss)
 from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Encoder
 
 __all__ = ["GraspClassifier", "classification_metrics", "HAND_SA"]
@@ -150,12 +151,7 @@ class GraspClassifier(GraspModel):
 
     def loss(self, batch):
         logits = self.forward(batch["p_vt"], batch.get("hand_cloud"), batch["state"])
-        y = batch["success"].to(logits)
-        pw = torch.tensor(self.config["pos_weight"], device=logits.device, dtype=logits.dtype)
-        loss = nn.functional.binary_cross_entropy_with_logits(logits, y, pos_weight=pw)
-        with torch.no_grad():
-            acc = ((logits > 0).to(y) == y).float().mean()
-        return loss, {"loss": float(loss.detach()), "accuracy": float(acc)}
+        return success_bce_loss(self, logits, batch["success"])
 
 
 def classification_metrics(probs, labels, *, threshold: float = 0.5, num_bins: int = 10) -> dict:

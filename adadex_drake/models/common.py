@@ -192,6 +192,16 @@ class HandCloudFeatures(nn.Module):
         return cloud[..., :3], nn.functional.one_hot(part, NUM_CLASSES).to(cloud.dtype)
 
 
+def success_bce_loss(model: nn.Module, logits: torch.Tensor, success: torch.Tensor):
+    """The classifiers' loss: BCE with the model's `pos_weight`, and the logs (loss, accuracy)."""
+    y = success.to(logits)
+    pw = torch.tensor(model.config["pos_weight"], device=logits.device, dtype=logits.dtype)
+    loss = nn.functional.binary_cross_entropy_with_logits(logits, y, pos_weight=pw)
+    with torch.no_grad():
+        acc = ((logits > 0).to(y) == y).float().mean()
+    return loss, {"loss": float(loss.detach()), "accuracy": float(acc)}
+
+
 def success_mask_mean(values: torch.Tensor, success: torch.Tensor | None) -> torch.Tensor:
     """Mean of per-sample values (B,) over the samples with success > 0.5 (all samples if None)."""
     if success is None:

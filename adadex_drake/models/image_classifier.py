@@ -27,7 +27,7 @@ from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models.common import (P_VT_COLUMNS, GraspModel, StateFeatures, default_joint_limits,
-                                        register_model)
+                                        register_model, success_bce_loss)
 from adadex_drake.models.pointnet2 import MLP
 
 __all__ = ["ImageGraspClassifier", "render_tactile_views"]
@@ -157,9 +157,4 @@ class ImageGraspClassifier(GraspModel):
     def loss(self, batch):
         image = batch["image"] if "image" in batch else self.render(batch["p_vt"])
         logits = self.forward_image(image, batch["state"])
-        y = batch["success"].to(logits)
-        pw = torch.tensor(self.config["pos_weight"], device=logits.device, dtype=logits.dtype)
-        loss = nn.functional.binary_cross_entropy_with_logits(logits, y, pos_weight=pw)
-        with torch.no_grad():
-            acc = ((logits > 0).to(y) == y).float().mean()
-        return loss, {"loss": float(loss.detach()), "accuracy": float(acc)}
+        return success_bce_loss(self, logits, batch["success"])

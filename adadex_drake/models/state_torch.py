@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import torch
 
+from adadex_drake.hand.torch_kinematics import quat_to_matrix  # noqa: F401 (one definition, re-exported)
+
 STATE_DIM = 29
 CORRECTION_DIM = 28
 NUM_JOINTS = 22
@@ -60,17 +62,6 @@ def rotvec_from_quat(q: torch.Tensor) -> torch.Tensor:
     angle = 2.0 * torch.atan2(s, q[..., :1])
     scale = torch.where(s2 < 1e-12, 2.0 / q[..., :1].clamp_min(1e-9), angle / s)
     return q[..., 1:] * scale
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) w x y z -> (..., 3, 3) rotation matrix (normalises q first)."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
