@@ -12,10 +12,12 @@ on this machine bound to 127.0.0.1).
 import argparse
 import sys
 
+import numpy as np
+
 from tqdm import tqdm
 
 from adadex_drake.data.collector import load_collect_config, plan_tasks, provenance, run_tasks
-from adadex_drake.data.pairs import METRICS, write_pairs
+from adadex_drake.data.pairs import METRICS, PAIR_KINDS, PAPER_PAIRING, PairingRule, write_pairs
 from adadex_drake.data.stats import format_stats, write_report
 from adadex_drake.data.store import AttemptStore, shard_name
 from adadex_drake.objects.registry import SPLITS, UnknownObjectError, get_object, list_objects
@@ -103,12 +105,19 @@ def _pairs(argv) -> int:
     p = argparse.ArgumentParser(prog="python -m adadex_drake.collect pairs")
     p.add_argument("store")
     p.add_argument("--metric", default="all", choices=[*METRICS, "all"])
+    p.add_argument("--max-distance", type=float, default=PairingRule.max_distance,
+                   help="largest d of a nearest-success pair (perturbations pair with their parent)")
+    p.add_argument("--paper-pairing", action="store_true",
+                   help="the paper's rule: every failure with its nearest success, no distance bound")
     args = p.parse_args(argv)
+    rule = PAPER_PAIRING if args.paper_pairing else PairingRule(max_distance=args.max_distance)
     store = AttemptStore(args.store)
     for m in (METRICS if args.metric == "all" else (args.metric,)):
-        pairs = write_pairs(store, m)
+        pairs = write_pairs(store, m, rule)
         d = pairs["distance"]
-        print(f"{m}: {len(d)} pairs" + (f", distance median {float(sorted(d)[len(d) // 2]):.3f}" if len(d) else ""))
+        parents = int(np.sum(pairs["kind"] == PAIR_KINDS["parent"]))
+        print(f"{m}: {len(d)} pairs ({parents} with the parent success)"
+              + (f", distance median {float(np.median(d)):.3f}" if len(d) else ""))
     return 0
 
 

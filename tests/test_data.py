@@ -12,7 +12,7 @@ import pytest
 from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_tasks
 from adadex_drake.data.dataset import AdaptationPairDataset, GraspAttemptDataset, validation_objects
 from adadex_drake.data.executor import AttemptExecutor
-from adadex_drake.data.pairs import build_pairs, pairwise_distance, write_pairs
+from adadex_drake.data.pairs import PAIR_KINDS, PAPER_PAIRING, PairingRule, build_pairs, pairwise_distance, write_pairs
 from adadex_drake.data.schema import FIELDS, SchemaError, validate_rows
 from adadex_drake.data.stats import compute_stats, write_report
 from adadex_drake.data.store import AttemptStore
@@ -119,6 +119,26 @@ def test_pairs_pick_the_nearest_success_of_the_same_object():
     assert pairs["fail"].tolist() == [0] and pairs["success"].tolist() == [1]
     assert pairs["distance"][0] == pytest.approx(0.1)
     np.testing.assert_allclose(pairs["correction"][0][:3], [0.01, 0, 0], atol=1e-12)
+
+
+def test_perturbation_failures_pair_with_their_parent_and_far_nearest_pairs_are_dropped():
+    base = HandState([0.0, 0.0, 0.1], [1, 0, 0, 0], np.zeros(22)).to_vector()
+    dx = lambda x: base + np.r_[x, 0, 0, np.zeros(26)]  # noqa: E731
+    # rows: 0 success (parent), 1 success nearer to row 2, 2 perturbation of row 0 (failed),
+    # 3 a failure 1 m from every success (d = 10 * 0.9 > max_distance)
+    states = np.stack([dx(0.0), dx(0.03), dx(0.025), dx(0.9)])
+    rows = {"state": states, "target": states, "success": np.array([True, True, False, False]),
+            "parent": np.array([-1, -1, 0, -1], dtype=np.int32)}
+    meta = [{"object": "a", "shard": "a0", "row": i} for i in range(4)]
+    attrs = {"a0": {"X_CO_rest": [0, 0, 0, 1, 0, 0, 0]}}
+    pairs = build_pairs(rows, meta, attrs, rule=PairingRule(max_distance=4.0))
+    assert pairs["fail"].tolist() == [2] and pairs["success"].tolist() == [0]
+    assert pairs["kind"].tolist() == [PAIR_KINDS["parent"]]
+    np.testing.assert_allclose(pairs["target_correction"][0][:3], [-0.025, 0, 0], atol=1e-12)
+    assert pairs["distance"][0] == pytest.approx(0.25)
+    paper = build_pairs(rows, meta, attrs, rule=PAPER_PAIRING)  # nearest success, no bound
+    assert paper["fail"].tolist() == [2, 3] and paper["success"].tolist() == [1, 1]
+    assert paper["kind"].tolist() == [PAIR_KINDS["nearest"]] * 2
 
 
 def test_pairs_compare_states_in_the_object_frame():

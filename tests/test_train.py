@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from adadex_drake.data.pairs import METRICS, write_pairs
+from adadex_drake.data.pairs import METRICS, PAPER_PAIRING, write_pairs
 from adadex_drake.data.schema import FIELDS
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.spec import shadow_hand_spec
@@ -75,7 +75,7 @@ def _make_store(path, objects=OBJECTS, successes=True):
             rows["success"][:] = False
         store.write_shard(f"{obj}__0000", rows, _attrs(obj, ATTEMPTS))
     for metric in METRICS:
-        write_pairs(store, metric)
+        write_pairs(store, metric, PAPER_PAIRING)  # random synthetic states: no distance bound
     return store
 
 

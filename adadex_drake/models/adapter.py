@@ -25,8 +25,14 @@ x_t (clipped to +-``x0_clip`` std). The classifier term needs a callable ``succe
 (B,)`` probabilities (frozen classifier, hand cloud recomputed from state_new by the caller: see
 `make_success_prob`), passed to `loss` or set once with `set_success_prob`; lambda is ``classifier_weight``.
 
-Sampling: `sample` draws x_T ~ N(0, I) from a seeded ``torch.Generator`` and runs DDIM; optional classifier
-guidance shifts the predicted clean sample each step by ``guidance_scale`` * ∇_{x0} log P(success).
+Sampling: `sample` draws x_T ~ N(0, temperature^2 I) from a seeded ``torch.Generator`` and runs DDIM;
+optional classifier guidance shifts the predicted clean sample each step by ``guidance_scale`` *
+∇_{x0} log P(success). ``temperature`` < 1 (the deployed default is the config's ``inference_temperature``)
+draws from the high-density core of the learned distribution: the correction a failed grasp needs is only
+partly explained by what the hand feels (on the seen store, the best linear predictor from touch and state
+explains ~25% of the joint and ~15% of the palm-position variance of the parent-pair corrections), and a
+full-temperature draw adds the unexplained spread back, so it lands farther from the success than no
+correction at all while the low-temperature draw keeps the explained part.
 """
 
 from __future__ import annotations
@@ -104,6 +110,8 @@ class GraspAdapter(GraspModel):
       classifier_weight: lambda of the success term. classifier_term_weighting: "uniform" (the paper's
         plain sum) or "alpha_bar" (each sample's term times ᾱ_t, so near-pure-noise steps, whose x̂0 is
         uninformative, count less).
+      inference_temperature: the default scale of the initial noise in `sample` (1 = the learned
+        distribution; 0 = DDIM's deterministic path from the origin).
     """
 
     KIND = "adapter"
@@ -115,9 +123,11 @@ class GraspAdapter(GraspModel):
                  num_blocks: int = 4, time_dim: int = 64, prediction_type: str = "sample",
                  num_train_timesteps: int = 100, beta_schedule: str = "squaredcos_cap_v2",
                  num_inference_steps: int = 10, x0_clip: float = 5.0, classifier_weight: float = 0.1,
-                 classifier_term_weighting: str = "uniform"):
+                 classifier_term_weighting: str = "uniform", inference_temperature: float = 1.0):
         if prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be epsilon or sample, got {prediction_type!r}")
+        if not 0.0 <= inference_temperature <= 1.0:
+            raise ValueError(f"inference_temperature must be in [0, 1], got {inference_temperature}")
         if classifier_term_weighting not in ("uniform", "alpha_bar"):
             raise ValueError("classifier_term_weighting must be uniform or alpha_bar, "
                              f"got {classifier_term_weighting!r}")
@@ -131,7 +141,8 @@ class GraspAdapter(GraspModel):
                       num_train_timesteps=int(num_train_timesteps), beta_schedule=beta_schedule,
                       num_inference_steps=int(num_inference_steps), x0_clip=float(x0_clip),
                       classifier_weight=float(classifier_weight),
-                      classifier_term_weighting=classifier_term_weighting)
+                      classifier_term_weighting=classifier_term_weighting,
+                      inference_temperature=float(inference_temperature))
         super().__init__(config)
         self.vt = TactileCloudFeatures(contact_ids=contact_ids, tactile_features=tactile_features,
                                        dense_tactile=dense_tactile, force_scale=force_scale)
@@ -234,8 +245,8 @@ class GraspAdapter(GraspModel):
     # ---- inference ---------------------------------------------------------------------------------
     def sample(self, p_vt: torch.Tensor, state: torch.Tensor, *, num_samples: int = 1,
                num_steps: int | None = None, generator: torch.Generator | None = None, eta: float = 0.0,
-               sampler: str = "ddim", guidance: SuccessProb | None = None, guidance_scale: float = 0.0
-               ) -> torch.Tensor:
+               sampler: str = "ddim", guidance: SuccessProb | None = None, guidance_scale: float = 0.0,
+               temperature: float | None = None) -> torch.Tensor:
         """Draws corrections Δs.
 
         Args:
@@ -246,6 +257,7 @@ class GraspAdapter(GraspModel):
           sampler: "ddim" (deterministic given x_T for eta = 0) or "ddpm" (ancestral).
           guidance: success_prob(p_vt, state_new) -> (B,) for classifier guidance; ``guidance_scale`` > 0 moves
             each step's predicted clean sample along ∇_{x0} log P(success) (normalised Δs units).
+          temperature: scale of the initial noise x_T (default the config's ``inference_temperature``).
 
         Returns:
           Δs in physical units (m, rad).
@@ -262,7 +274,9 @@ class GraspAdapter(GraspModel):
         if sched is None:
             raise ValueError(f"sampler must be ddim or ddpm, got {sampler!r}")
         sched.set_timesteps(num_steps, device=cond.device)
-        x = torch.randn(cond.shape[0], CORRECTION_DIM, generator=generator, device=cond.device, dtype=cond.dtype)
+        temperature = self.config.get("inference_temperature", 1.0) if temperature is None else float(temperature)
+        x = temperature * torch.randn(cond.shape[0], CORRECTION_DIM, generator=generator, device=cond.device,
+                                      dtype=cond.dtype)
         guided = guidance is not None and guidance_scale > 0
         for t in sched.timesteps:
             tt = torch.full((x.shape[0],), int(t), device=x.device, dtype=torch.long)

@@ -33,8 +33,10 @@ Validation metrics and the trivial reference each must beat (``baseline_*`` keys
   joint MSE); reference: the training-mean pose (mean p, chordal-mean q, mean j) for every object.
 - classifier: BCE, accuracy, precision, recall, F1, AUROC, ECE, Brier (`classification_metrics`) and a
   reliability diagram; reference: the constant training success rate.
-- adapter: the pair distance d between the seeded DDIM sample applied to the failure and the success, and
-  its terms, vs applying no correction (and the training-mean correction); d of the mean of 8 samples
+- adapter: the pair distance d between the seeded DDIM sample (at the model's deployed
+  ``inference_temperature``) applied to the failure and the success, and its terms, vs applying no
+  correction (and the training-mean correction); the same d at temperatures 0, 0.5 and 1
+  (``val_d_t0`` ...); d of the mean of 8 samples
   (``val_d_mean8``, an estimate of the conditional mean); and the frozen classifier's mean P(success) before / after the
   sampled correction (and at the true correction).
 """
@@ -92,7 +94,9 @@ _SA = [[32, 0.03, 8, [16, 16]], [8, 0.08, 8, [32, 32]]]
 _HAND_SA = [[16, 0.05, 8, [16, 16]], [8, 0.1, 8, [32, 32]]]
 _GLOBAL = [32, 64]
 MODEL_PRESETS: dict[str, dict[str, dict]] = {
-    "default": {},
+    # The adapter is deployed at temperature 0 (DDIM's deterministic path from x_T = 0, ~ the conditional
+    # mode): see `adadex_drake.models.adapter` on why full-temperature draws land farther than no correction.
+    "default": {"adapter": dict(inference_temperature=0.0)},
     # Small networks for smoke runs and tests (minutes -> seconds); not for real training.
     "tiny": {
         "cmap": dict(sa=_SA, global_widths=_GLOBAL, fp_widths=[[32], [32], [32]], head_widths=[32]),
@@ -111,7 +115,7 @@ def resolve_model_config(value: str | dict | None) -> dict[str, dict]:
     """``--model-config``: a preset name (default, tiny), a JSON object or a JSON file, mapping a model
     (cmap, pose, classifier, image_classifier, adapter) to constructor keyword arguments."""
     if value is None or value == "":
-        return {}
+        value = "default"
     if isinstance(value, dict):
         cfg = value
     elif value in MODEL_PRESETS:
@@ -594,6 +598,7 @@ class ClassifierTask(Task):
 
 
 _MEAN_OF = 8  # samples averaged for the adapter's val_d_mean8
+_TEMPERATURES = (0.0, 0.5, 1.0)  # initial-noise scales whose sample d is reported (val_d_t0, val_d_t0.5, val_d_t1)
 
 
 class AdapterTask(Task):
@@ -735,14 +740,18 @@ class AdapterTask(Task):
         from adadex_drake.models.state_torch import apply_correction_torch
         gen = torch.Generator(device=device).manual_seed(self.cfg.seed)
         errs_pred, errs_mean, errs_zero, probs = [], [], [], {"before": [], "after": [], "goal": []}
+        errs_temp = {t: [] for t in _TEMPERATURES}
         for batch in loader:
             b = self.prepare(batch, device)
-            delta = model.sample(b["p_vt_f"], b["state_f"], generator=gen)
+            delta = model.sample(b["p_vt_f"], b["state_f"], generator=gen)  # the deployed temperature
+            base, goal = self._base_goal(model, b)
+            for t in _TEMPERATURES:
+                d_t = model.sample(b["p_vt_f"], b["state_f"], generator=gen, temperature=t)
+                errs_temp[t].append(state_errors(apply_correction_torch(base, d_t, model.lower, model.upper), goal))
             # The mean of several samples estimates the conditional mean E[Δs | P_vt^f, s^f]: it shows
             # whether the model learned the direction of the correction even where single draws, which
             # carry the spread of the learned distribution, land farther than no correction at all.
             mean = model.sample(b["p_vt_f"], b["state_f"], generator=gen, num_samples=_MEAN_OF).mean(1)
-            base, goal = self._base_goal(model, b)
             errs_pred.append(state_errors(apply_correction_torch(base, delta, model.lower, model.upper), goal))
             errs_mean.append(state_errors(apply_correction_torch(base, mean, model.lower, model.upper), goal))
             errs_zero.append(state_errors(base, goal))
@@ -761,7 +770,8 @@ class AdapterTask(Task):
                "val_pos_err": float(ep["pos"].mean()), "val_rot_err": float(ep["rot"].mean()),
                "val_joint_err": float(ep["joint"].mean()),
                "val_improved_fraction": float((ep["d"] < ez["d"]).double().mean()),
-               f"val_d_mean{_MEAN_OF}": float(em["d"].mean())}
+               f"val_d_mean{_MEAN_OF}": float(em["d"].mean()),
+               **{f"val_d_t{t:g}": float(cat(errs_temp[t])["d"].mean()) for t in _TEMPERATURES}}
         if "classifier_term" in logs:
             out["val_classifier_term"] = logs["classifier_term"]
         if probs["before"]:
