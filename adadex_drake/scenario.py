@@ -15,6 +15,7 @@ from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.sensors import CameraConfig
 
+from adadex_drake.hardware_config import HardwareConfig
 from adadex_drake.perception_config import PointCloudConfig
 from adadex_drake.systems.grasp_sequencer import SequencerConfig
 from adadex_drake.tactile_config import TactileConfig
@@ -74,6 +75,9 @@ class Scenario:
     point_cloud: PointCloudConfig = field(default_factory=PointCloudConfig)
     tactile: TactileConfig = field(default_factory=TactileConfig)
     sequencer: SequencerConfig = field(default_factory=SequencerConfig)
+    #: The LCM hardware interface (channels, rates, safety limits); used by `MakeGraspStation(...,
+    #: hardware=True)` and `python -m adadex_drake.hardware_sim`. See `assets/scenarios/hardware.yaml`.
+    hardware: HardwareConfig = field(default_factory=HardwareConfig)
 
     def validate(self) -> "Scenario":
         if self.contact not in CONTACT_MODELS:
@@ -93,6 +97,7 @@ class Scenario:
             if hasattr(sub, "validate"):
                 sub.validate()
         self.sequencer.__post_init__()
+        self.hardware.validate()
         return self
 
 

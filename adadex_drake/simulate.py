@@ -6,12 +6,18 @@
     python -m adadex_drake.simulate --object my_mug.obj --scale 0.001 --meshcat
     python -m adadex_drake.simulate --record episode.html
     python -m adadex_drake.simulate --list-objects
+    python -m adadex_drake.simulate --hardware --lcm-url URL --method heuristic   # a robot over LCM
+
+With --hardware the same pipeline drives `MakeGraspStation(scenario, hardware=True)`: a real hand (see
+docs/hardware.md) or the stand-in `python -m adadex_drake.hardware_sim --lcm-url URL` started first.
+The object, seed and contact flags then describe nothing the controller simulates (the robot side owns
+the scene); --seed still seeds the method.
 
 The default method is `adadexgrasp`: contact map -> grasp pose -> execute -> classify the grasp from touch;
 if p < 0.5 adapt it (at most 5 times) -> lift. Prints the stage timeline, the closed loop's y_k per
 iteration, the tactile reading per pad at the first pre-lift moment and the outcome; the last
 line is `result: success` or `result: failure: <reason>`. Exit status 0 on success, 1 on failure, 2 on
-bad input.
+bad input, 3 when the robot does not answer (--hardware).
 """
 
 import argparse
@@ -36,7 +42,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="adadexgrasp", help="grasp method (default adadexgrasp: the learned closed loop)")
     p.add_argument("--weights", default=None, help="folder of trained models (default: the shipped weights)")
     p.add_argument("--max-sim-time", type=float, default=40.0, help="s; five re-grasps need ~30 s")
-    p.add_argument("--hardware", action="store_true", help="drive a real hand over LCM (not available yet)")
+    p.add_argument("--hardware", action="store_true",
+                   help="drive a robot over LCM (channels in the scenario's hardware: section)")
+    p.add_argument("--lcm-url", default=None,
+                   help="LCM URL for --hardware (default: the scenario's hardware.lcm_url, else Drake's default "
+                        "udpm://239.255.76.67:7667?ttl=0)")
     return p
 
 
@@ -48,8 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         for e in list_objects():
             print(f"{e.split}\t{e.category}\t{e.name}")
         return 0
-    if args.hardware:
-        print("error: hardware mode (LCM) is not implemented yet", file=sys.stderr)
+    if args.lcm_url is not None and not args.hardware:
+        print("error: --lcm-url needs --hardware", file=sys.stderr)
         return 2
 
     from adadex_drake.scenario import load_scenario
@@ -62,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         scenario.point_cloud.seed = args.seed
         if args.contact:
             scenario.contact = args.contact
+        if args.lcm_url is not None:
+            scenario.hardware.lcm_url = args.lcm_url
         scenario.validate()
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -82,15 +94,33 @@ def main(argv: list[str] | None = None) -> int:
     from adadex_drake.objects.registry import UnknownObjectError
 
     from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.hardware_episode import HardwareEpisodeError
     from adadex_drake.eval.methods import MethodContext, MethodError, build_method
+    from adadex_drake.systems.hardware_safety import HardwareStartupError
     from adadex_drake.models.checkpoints import CheckpointError
 
     try:
         parts = build_method(args.method, MethodContext(weights=args.weights, seed=args.seed), scenario)
-        pipeline = MakeGraspPipeline(scenario, meshcat, proposer=parts.proposer, refinement=parts.refinement)
-        print(f"method {args.method}")
-        result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test,
-                             pipeline=pipeline, max_sim_time=args.max_sim_time)
+        if args.hardware:
+            from adadex_drake.diagrams.station import MakeGraspStation
+            from adadex_drake.eval.hardware_episode import run_hardware_episode
+
+            if args.push_test:
+                raise NotImplementedError("--push-test pushes the simulated object; it has no meaning with --hardware")
+            station = MakeGraspStation(scenario, meshcat, hardware=True)
+            pipeline = MakeGraspPipeline(scenario, meshcat, proposer=parts.proposer, refinement=parts.refinement,
+                                         station=station)
+            print(f"method {args.method} on hardware over LCM {station.lcm_url}", flush=True)
+            result = run_hardware_episode(scenario, pipeline=pipeline, meshcat=meshcat, record=args.record,
+                                          max_sim_time=args.max_sim_time)
+        else:
+            pipeline = MakeGraspPipeline(scenario, meshcat, proposer=parts.proposer, refinement=parts.refinement)
+            print(f"method {args.method}")
+            result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test,
+                                 pipeline=pipeline, max_sim_time=args.max_sim_time)
+    except (HardwareStartupError, HardwareEpisodeError) as e:
+        print(f"error: hardware: {e}", file=sys.stderr)
+        return 3
     except (MeshImportError, UnknownObjectError, MissingDependencyError, FileNotFoundError, MethodError,
             CheckpointError, NotImplementedError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -261,19 +261,19 @@ def test_pure_function_table_only_and_no_input_are_empty():
 
 
 def test_depth_noise_moves_points_along_camera_rays():
-    from adadex_drake.systems.object_point_cloud import _add_depth_noise
+    from adadex_drake.systems.object_point_cloud import add_depth_noise
 
     X_WC = CameraPoseLookAt([-0.5, 0.2, 0.4], [0.0, 0.0, 0.05])
     rng = np.random.default_rng(6)
     p_WQ = rng.uniform([-0.05, -0.05, 0.0], [0.05, 0.05, 0.1], (2000, 3))
-    noisy = _add_depth_noise(p_WQ, X_WC, 0.002, np.random.default_rng(0))
+    noisy = add_depth_noise(p_WQ, X_WC, 0.002, np.random.default_rng(0))
     ray, moved = p_WQ - X_WC.translation(), noisy - X_WC.translation()
     # Same ray (parallel to the original), and the depth error has the asked std.
     np.testing.assert_allclose(np.cross(ray, moved), 0.0, atol=1e-12)
     z_C = X_WC.rotation().matrix()[:, 2]
     assert np.std(moved @ z_C - ray @ z_C) == pytest.approx(0.002, rel=0.1)
     # Without a pose: isotropic world-frame noise of the same std per axis.
-    noisy = _add_depth_noise(p_WQ, None, 0.002, np.random.default_rng(0))
+    noisy = add_depth_noise(p_WQ, None, 0.002, np.random.default_rng(0))
     np.testing.assert_allclose(np.std(noisy - p_WQ, axis=0), 0.002, rtol=0.1)
 
 

@@ -1,7 +1,8 @@
 """MakeGraspStation: the simulated tactile ShadowHand world with the ports a controller talks to.
 
 In the style of RussTedrake/manipulation's `MakeHardwareStation`: one function builds the station from a
-scenario; `hardware=True` will build an LCM interface exporting the same ports (a later issue).
+scenario; `hardware=True` builds the LCM interface to a real hand exporting the same ports
+(`adadex_drake.diagrams.hardware_station`; channels and rates in the scenario's `hardware:` section).
 
 Exported ports (the same names in simulation and on hardware):
   inputs:
@@ -107,19 +108,25 @@ def _add_table(plant, table) -> None:
     plant.RegisterVisualGeometry(plant.world_body(), X_WT, shape, "table_visual", [0.76, 0.70, 0.60, 1.0])
 
 
-def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hardware: bool = False) -> GraspStation:
+def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hardware: bool = False,
+                     lcm=None) -> GraspStation:
     """Builds the grasp station for `scenario`.
 
     Args:
       scenario: a validated Scenario (see `adadex_drake.scenario.load_scenario`).
       meshcat: if given, the station publishes its geometry and contact forces there.
-      hardware: build the LCM hardware interface instead of the simulation (not implemented yet).
+      hardware: build the LCM hardware interface instead of the simulation (`MakeHardwareStation`: the
+        same ports except the simulation-only ones, plus `hardware.*` fault ports).
+      lcm: hardware only: the DrakeLcm to talk on (default: one on `scenario.hardware.lcm_url`).
     Returns:
       A GraspStation diagram with the ports listed in this module's docstring.
     """
     if hardware:
-        raise NotImplementedError("MakeGraspStation(hardware=True): the LCM hardware interface is not built yet "
-                                  "(tracked as the hardware-mode issue); use the simulated station")
+        from adadex_drake.diagrams.hardware_station import MakeHardwareStation  # imports this module
+
+        return MakeHardwareStation(scenario, meshcat, lcm=lcm)
+    if lcm is not None:
+        raise ValueError("MakeGraspStation: `lcm` is for the hardware station (hardware=True) only")
     scenario.validate()
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(scenario.plant, builder)

@@ -88,7 +88,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     if meshcat is not None:
         # Look at the table from the front-left, close enough to see the fingers.
         meshcat.SetCameraPose([-0.45, 0.35, 0.45], [0.0, 0.0, 0.12])
-        _draw_cloud(meshcat, station, st_ctx)
+        draw_cloud(meshcat, station, st_ctx)
         _draw_predicted_contact_map(meshcat, pipeline, ctx, station, st_ctx)
         if record:
             meshcat.StartRecording(set_visualizations_while_recording=False)
@@ -145,10 +145,10 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
                          target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall,
-                                                **_refinement_extras(pipeline, ctx)})
+                                                **refinement_extras(pipeline, ctx)})
 
 
-def _refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
+def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
     """The closed loop's record: y_k per iteration, the corrections, how many were made."""
     ref = pipeline.refinement
     if ref is None:
@@ -218,7 +218,7 @@ def _draw_probability(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
     meshcat.SetTransform("/refinement/probability", RigidTransform([0.25, -0.25, 0.05 * y]))
 
 
-def _draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:
+def draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:
     cloud = station.GetOutputPort("object.point_cloud").Eval(st_ctx)
     meshcat.SetObject("/perception/object_cloud", cloud, point_size=0.004, rgba=Rgba(0.1, 0.6, 1.0, 1.0))
 

@@ -61,7 +61,7 @@ def _as_rgb_float(rgb, n: int, index: int) -> np.ndarray:
     return rgb.astype(np.float64)
 
 
-def _add_depth_noise(p_WQ: np.ndarray, X_WC: Optional[RigidTransform], std: float,
+def add_depth_noise(p_WQ: np.ndarray, X_WC: Optional[RigidTransform], std: float,
                      rng: np.random.Generator) -> np.ndarray:
     """Perturbs points by Gaussian depth noise of standard deviation ``std`` (m).
 
@@ -162,7 +162,7 @@ def extract_object_cloud(
         finite = np.all(np.isfinite(xyz), axis=1)
         xyz, rgb = xyz[finite], rgb[finite]
         if config.depth_noise_std > 0 and len(xyz):
-            xyz = _add_depth_noise(xyz, X_WC, config.depth_noise_std, rng)
+            xyz = add_depth_noise(xyz, X_WC, config.depth_noise_std, rng)
         xyz_parts.append(xyz)
         rgb_parts.append(rgb)
     if not xyz_parts:
