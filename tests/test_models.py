@@ -359,6 +359,30 @@ def test_make_success_prob_freezes_classifier():
 
 
 # ---- sampling --------------------------------------------------------------------------------------------
+def test_adapter_temperature_zero_is_the_deterministic_path_and_target_conditioning_is_used():
+    torch.manual_seed(0)
+    batch = _batch()
+    ad = TINY["adapter"](condition_on_target=True, inference_temperature=0.0).eval()
+    target = _random_states(B, torch.Generator().manual_seed(5))
+
+    def draw(seed, tgt=target, **kw):
+        return ad.sample(batch["p_vt_f"], batch["state_f"], num_steps=4, target=tgt,
+                         generator=torch.Generator().manual_seed(seed), **kw)
+
+    # x_T = 0 and eta = 0: the seed no longer matters; at temperature 1 it does.
+    torch.testing.assert_close(draw(1), draw(2), rtol=0, atol=0)
+    assert not torch.allclose(draw(1, temperature=1.0), draw(2, temperature=1.0))
+    # The commanded grasp is an input: another target, another correction.
+    assert not torch.allclose(draw(1), draw(1, tgt=_random_states(B, torch.Generator().manual_seed(6))))
+    with pytest.raises(ValueError, match="commanded grasp"):
+        draw(1, tgt=None)
+    with pytest.raises(ValueError, match="inference_temperature"):
+        TINY["adapter"](inference_temperature=2.0)
+    # Training reads the batch's commanded grasp.
+    loss, _ = ad.train().loss({**batch, "target_f": target})
+    assert torch.isfinite(loss)
+
+
 def test_seeded_sampling_is_deterministic():
     torch.manual_seed(0)
     batch = _batch()

@@ -11,7 +11,11 @@ the default) or the noise ε (``"epsilon"``). x0-prediction is the default becau
 the clean Δs, which is then the network output itself, and (b) with the cosine schedule ᾱ at the last of 100
 steps is 2.4e-7, so the first DDIM step's x0 = (x_t - sqrt(1 - ᾱ) ε̂) / sqrt(ᾱ) amplifies ε errors ~2000x:
 on a tiny overfit batch x0-prediction reproduces Δs* with ~1e-3 normalised MSE, ε-prediction does not.
-The condition is MLP([PointNet++ global feature of P_vt^f, MLP(s^f)]).
+The condition is MLP([PointNet++ global feature of P_vt^f, MLP(s^f)]), with ``condition_on_target`` also
+MLP(s_g^f) of the failed attempt's commanded grasp, the grasp the correction is applied to (known at run
+time): on the seen store, the commanded grasp explains ~30% of the joint-correction variance of the
+parent pairs and the measured state alone ~23% (ridge regression), because the command carries the
+perturbation that the fingers' contact with the object hides in the measured joints.
 Noise schedule: diffusers' DDPMScheduler for training (``num_train_timesteps``, ``beta_schedule``), DDIM
 (`diffusers.DDIMScheduler`, "trailing" spacing, ``num_inference_steps`` = 10 by default, eta = 0) for sampling.
 
@@ -112,6 +116,8 @@ class GraspAdapter(GraspModel):
         uninformative, count less).
       inference_temperature: the default scale of the initial noise in `sample` (1 = the learned
         distribution; 0 = DDIM's deterministic path from the origin).
+      condition_on_target: also condition on the commanded grasp s_g^f (``target`` arguments / batch
+        ``target_f``).
     """
 
     KIND = "adapter"
@@ -123,7 +129,8 @@ class GraspAdapter(GraspModel):
                  num_blocks: int = 4, time_dim: int = 64, prediction_type: str = "sample",
                  num_train_timesteps: int = 100, beta_schedule: str = "squaredcos_cap_v2",
                  num_inference_steps: int = 10, x0_clip: float = 5.0, classifier_weight: float = 0.1,
-                 classifier_term_weighting: str = "uniform", inference_temperature: float = 1.0):
+                 classifier_term_weighting: str = "uniform", inference_temperature: float = 1.0,
+                 condition_on_target: bool = False):
         if prediction_type not in ("epsilon", "sample"):
             raise ValueError(f"prediction_type must be epsilon or sample, got {prediction_type!r}")
         if not 0.0 <= inference_temperature <= 1.0:
@@ -142,15 +149,18 @@ class GraspAdapter(GraspModel):
                       num_inference_steps=int(num_inference_steps), x0_clip=float(x0_clip),
                       classifier_weight=float(classifier_weight),
                       classifier_term_weighting=classifier_term_weighting,
-                      inference_temperature=float(inference_temperature))
+                      inference_temperature=float(inference_temperature),
+                      condition_on_target=bool(condition_on_target))
         super().__init__(config)
         self.vt = TactileCloudFeatures(contact_ids=contact_ids, tactile_features=tactile_features,
                                        dense_tactile=dense_tactile, force_scale=force_scale)
         self.encoder = PointNet2Encoder(self.vt.out_channels, sa=sa, global_widths=global_widths, norm=norm,
                                         coord_scale=coord_scale)
         self.state_features = StateFeatures(lower, upper, widths=state_widths)
-        self.cond = MLP(self.encoder.out_channels + self.state_features.out_channels, [cond_dim, cond_dim],
-                        norm="layer", last_act=False)
+        self.target_features = (StateFeatures(lower, upper, widths=state_widths) if condition_on_target
+                                else None)
+        cond_in = self.encoder.out_channels + self.state_features.out_channels * (2 if condition_on_target else 1)
+        self.cond = MLP(cond_in, [cond_dim, cond_dim], norm="layer", last_act=False)
         self.denoiser = _Denoiser(CORRECTION_DIM, cond_dim, hidden, num_blocks, time_dim)
         self.register_buffer("stat_corr_mean", torch.zeros(CORRECTION_DIM))
         self.register_buffer("stat_corr_std", torch.ones(CORRECTION_DIM))
@@ -172,6 +182,8 @@ class GraspAdapter(GraspModel):
     def set_position_stats(self, mean, std) -> None:
         """Dataset mean and std (m) of the failed palm position in O (normalises s^f)."""
         self.state_features.set_position_stats(mean, std)
+        if self.target_features is not None:
+            self.target_features.set_position_stats(mean, std)
 
     def set_correction_stats(self, mean, std) -> None:
         """Per-dimension mean and std of Δs* over the training pairs (28 each)."""
@@ -183,11 +195,16 @@ class GraspAdapter(GraspModel):
         self.__dict__["_success_prob"] = fn
 
     # ---- network -----------------------------------------------------------------------------------
-    def condition(self, p_vt: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """(B, N, 13), (B, 29) -> condition vector (B, cond_dim)."""
+    def condition(self, p_vt: torch.Tensor, state: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, 13), (B, 29) [, (B, 29) commanded grasp] -> condition vector (B, cond_dim)."""
         xyz, feats = self.vt(p_vt)
         g = self.encoder(xyz, feats)
-        return self.cond(torch.cat([g, self.state_features(state.to(g))], dim=-1))
+        parts = [g, self.state_features(state.to(g))]
+        if self.target_features is not None:
+            if target is None:
+                raise ValueError("this adapter is conditioned on the commanded grasp: pass target (B, 29)")
+            parts.append(self.target_features(target.to(g)))
+        return self.cond(torch.cat(parts, dim=-1))
 
     def normalize(self, delta: torch.Tensor) -> torch.Tensor:
         return (delta - self.stat_corr_mean) / self.stat_corr_std
@@ -216,7 +233,7 @@ class GraspAdapter(GraspModel):
 
     def loss(self, batch, success_prob: SuccessProb | None = None):
         p_vt, s_f = batch["p_vt_f"], batch["state_f"]
-        cond = self.condition(p_vt, s_f)
+        cond = self.condition(p_vt, s_f, batch.get("target_f"))
         x0 = self.normalize(self.target_correction(batch).to(cond))
         B = x0.shape[0]
         t = torch.randint(0, self.config["num_train_timesteps"], (B,), device=x0.device)
@@ -246,7 +263,7 @@ class GraspAdapter(GraspModel):
     def sample(self, p_vt: torch.Tensor, state: torch.Tensor, *, num_samples: int = 1,
                num_steps: int | None = None, generator: torch.Generator | None = None, eta: float = 0.0,
                sampler: str = "ddim", guidance: SuccessProb | None = None, guidance_scale: float = 0.0,
-               temperature: float | None = None) -> torch.Tensor:
+               temperature: float | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
         """Draws corrections Δs.
 
         Args:
@@ -258,13 +275,14 @@ class GraspAdapter(GraspModel):
           guidance: success_prob(p_vt, state_new) -> (B,) for classifier guidance; ``guidance_scale`` > 0 moves
             each step's predicted clean sample along ∇_{x0} log P(success) (normalised Δs units).
           temperature: scale of the initial noise x_T (default the config's ``inference_temperature``).
+          target: (B, 29) the failed commanded grasp s_g^f (required with ``condition_on_target``).
 
         Returns:
           Δs in physical units (m, rad).
         """
         num_steps = num_steps or self.config["num_inference_steps"]
         with torch.no_grad():
-            cond = self.condition(p_vt, state)
+            cond = self.condition(p_vt, state, target)
         B = cond.shape[0]
         if num_samples > 1:
             cond = cond.repeat_interleave(num_samples, dim=0)

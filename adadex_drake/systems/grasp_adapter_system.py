@@ -36,13 +36,16 @@ class AdapterCorrector:
         self.spec = spec or shadow_hand_spec()
         self.last_correction = np.zeros(CORRECTION_DIM)
 
-    def sample_correction(self, p_vt_C: np.ndarray, state_C: HandState, *, key: int) -> np.ndarray:
-        """Δs (28) for P_vt (N, 13) and the measured state in C; ``key`` seeds the noise."""
+    def sample_correction(self, p_vt_C: np.ndarray, state_C: HandState, *, key: int,
+                          target_C: HandState | None = None) -> np.ndarray:
+        """Δs (28) for P_vt (N, 13), the measured state and the commanded grasp in C; ``key`` seeds the noise."""
         g = torch.Generator().manual_seed(
             content_digest(np.array([self.seed], dtype=np.int64), np.array([key], dtype=np.uint64)) >> 1)
         delta = self.model.sample(torch.as_tensor(p_vt_C, dtype=torch.float32)[None],
                                   torch.as_tensor(state_C.to_vector(), dtype=torch.float32)[None],
-                                  num_samples=1, num_steps=self.num_steps, generator=g)
+                                  num_samples=1, num_steps=self.num_steps, generator=g,
+                                  target=None if target_C is None else
+                                  torch.as_tensor(target_C.to_vector(), dtype=torch.float32)[None])
         delta = delta.reshape(-1).double().cpu().numpy()
         if delta.shape != (CORRECTION_DIM,) or not np.all(np.isfinite(delta)):
             raise ValueError(f"the adapter returned a bad correction (shape {delta.shape}, finite "
@@ -53,7 +56,7 @@ class AdapterCorrector:
                 target_C: HandState) -> HandState:
         """The next grasp target in C."""
         key = content_digest(p_vt_C, state_C.to_vector(), target_C.to_vector())
-        delta = self.sample_correction(p_vt_C, state_C, key=key)
+        delta = self.sample_correction(p_vt_C, state_C, key=key, target_C=target_C)
         self.last_correction = delta
         base = target_C if self.correction_target == "target" else state_C
         return base.apply_correction(delta, self.spec)

@@ -87,7 +87,9 @@ DEFAULTS = {
     "cmap": Defaults(32, 1e-3, 30),
     "pose": Defaults(32, 1e-3, 30),
     "classifier": Defaults(128, 3e-4, 20),
-    "adapter": Defaults(256, 1e-4, 40),
+    # The adapter: batch 64 / lr 3e-4, not the paper's 256 / 1e-4: 256 leaves ~5 steps an epoch on the
+    # ~1,200 training pairs of a 5,000-attempt store (the paper's data is orders of magnitude larger).
+    "adapter": Defaults(64, 3e-4, 40),
 }
 
 _SA = [[32, 0.03, 8, [16, 16]], [8, 0.08, 8, [32, 32]]]
@@ -96,7 +98,13 @@ _GLOBAL = [32, 64]
 MODEL_PRESETS: dict[str, dict[str, dict]] = {
     # The adapter is deployed at temperature 0 (DDIM's deterministic path from x_T = 0, ~ the conditional
     # mode): see `adadex_drake.models.adapter` on why full-temperature draws land farther than no correction.
-    "default": {"adapter": dict(inference_temperature=0.0)},
+    # Its encoder is smaller than the other models' (64/16 centroids, widths to 128): the ~1,200 parent
+    # pairs of a 5,000-attempt store overfit the full encoder within a few epochs, and most of what can be
+    # predicted comes from the states (see `adadex_drake.models.adapter`); it also trains ~4x faster.
+    "default": {"adapter": dict(inference_temperature=0.0, condition_on_target=True,
+                                sa=[[64, 0.04, 16, [32, 32, 64]], [16, 0.10, 16, [64, 64, 128]]],
+                                global_widths=[128, 128], state_widths=[128, 128], cond_dim=128, hidden=128,
+                                num_blocks=3)},
     # Small networks for smoke runs and tests (minutes -> seconds); not for real training.
     "tiny": {
         "cmap": dict(sa=_SA, global_widths=_GLOBAL, fp_widths=[[32], [32], [32]], head_widths=[32]),
@@ -725,7 +733,7 @@ class AdapterTask(Task):
         return b
 
     def stats_forward(self, model, batch):
-        model.condition(batch["p_vt_f"], batch["state_f"])  # the denoiser has layer norms only
+        model.condition(batch["p_vt_f"], batch["state_f"], batch["target_f"])  # the denoiser has layer norms only
 
     def _base_goal(self, model, b) -> tuple[torch.Tensor, torch.Tensor]:
         """(the state the correction applies to, the success it should reach), both in the failure's C."""
@@ -743,15 +751,16 @@ class AdapterTask(Task):
         errs_temp = {t: [] for t in _TEMPERATURES}
         for batch in loader:
             b = self.prepare(batch, device)
-            delta = model.sample(b["p_vt_f"], b["state_f"], generator=gen)  # the deployed temperature
+            cond_kw = {"generator": gen, "target": b["target_f"]}
+            delta = model.sample(b["p_vt_f"], b["state_f"], **cond_kw)  # the deployed temperature
             base, goal = self._base_goal(model, b)
             for t in _TEMPERATURES:
-                d_t = model.sample(b["p_vt_f"], b["state_f"], generator=gen, temperature=t)
+                d_t = model.sample(b["p_vt_f"], b["state_f"], temperature=t, **cond_kw)
                 errs_temp[t].append(state_errors(apply_correction_torch(base, d_t, model.lower, model.upper), goal))
             # The mean of several samples estimates the conditional mean E[Δs | P_vt^f, s^f]: it shows
             # whether the model learned the direction of the correction even where single draws, which
             # carry the spread of the learned distribution, land farther than no correction at all.
-            mean = model.sample(b["p_vt_f"], b["state_f"], generator=gen, num_samples=_MEAN_OF).mean(1)
+            mean = model.sample(b["p_vt_f"], b["state_f"], num_samples=_MEAN_OF, **cond_kw).mean(1)
             errs_pred.append(state_errors(apply_correction_torch(base, delta, model.lower, model.upper), goal))
             errs_mean.append(state_errors(apply_correction_torch(base, mean, model.lower, model.upper), goal))
             errs_zero.append(state_errors(base, goal))
