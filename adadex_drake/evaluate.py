@@ -39,6 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", help="registry names, mesh files or mesh folders, comma-separated (overrides --split)")
     p.add_argument("--scale", type=float, default=1.0, help="scale of mesh files to metres (e.g. 0.001 for mm)")
     p.add_argument("--weights", help="trained models folder (runs/NAME); default: the shipped weights")
+    p.add_argument("--ppo-policy", help="the ppo method's policy: a run folder of `python -m adadex_drake.rl "
+                                        "train` or a model .zip (default: <weights>/ppo/)")
     p.add_argument("--ablation-weights", help="run folder with the ablations' <model>-<ablation>/ folders "
                                               "(default: --weights)")
     p.add_argument("--contact", choices=sorted(CONTACT_MODELS), default="point",
@@ -128,7 +130,8 @@ def _run(argv) -> int:
     cfg = EvalConfig(seed=args.seed, contact=args.contact, weights=args.weights, ablation_weights=args.ablation_weights,
                      tau=args.tau, max_iterations=args.max_iterations, num_candidates=args.num_candidates,
                      analytic_candidates=args.analytic_candidates, max_sim_time=args.max_sim_time,
-                     push_test=args.push_test, methods=methods, trials_per_object=args.trials_per_object,
+                     push_test=args.push_test, ppo_policy=args.ppo_policy, methods=methods,
+                     trials_per_object=args.trials_per_object,
                      command=shlex.join(["python", "-m", "adadex_drake.evaluate", *argv]))
     ctx = cfg.context()
     for m in methods:

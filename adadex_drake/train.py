@@ -3,7 +3,10 @@
     python -m adadex_drake.train {cmap,pose,classifier,adapter,all} --data STORE --out runs/NAME
         [--epochs N] [--seed S] [--batch-size B] [--lr LR] [--workers 0] [--ablation NAME]
         [--max-train-samples K] [--device cpu|cuda] [--model-config tiny|JSON|FILE]
-        [--adapter-target target|state] [--lambda-cls L] [--classifier PATH]
+        [--adapter-target target|state] [--lambda-cls L] [--classifier PATH] [--source rl|synthesis|both]
+
+``diffuser``, ``diffuser_evaluator`` and ``diffuser_evaluator_vt`` train the DexDiffuser baselines' models
+(`adadex_drake.training.diffuser_tasks`; not part of ``all``).
 
 ``all`` trains cmap, pose, classifier and adapter in that order (the adapter's classifier term uses the
 classifier just trained); with ``--ablation`` only the models that ablation changes.
@@ -35,13 +38,14 @@ import shlex
 import sys
 
 from adadex_drake.training.ablations import ABLATIONS, MODELS, applies_to, get_ablation
+from adadex_drake.training.diffuser_tasks import DIFFUSER_MODELS, DiffuserTrainConfig
 from adadex_drake.training.errors import TrainingError
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m adadex_drake.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("model", choices=[*MODELS, "all"])
+    p.add_argument("model", choices=[*MODELS, "all", *DIFFUSER_MODELS])
     p.add_argument("--data", required=True, help="attempt store (python -m adadex_drake.collect --out ...)")
     p.add_argument("--out", required=True, help="run directory, e.g. runs/NAME")
     p.add_argument("--epochs", type=int, help="epochs (default per model, see above)")
@@ -65,6 +69,9 @@ def _parser() -> argparse.ArgumentParser:
                                         "OUT/classifier[-ABLATION]/best)")
     p.add_argument("--val-fraction", type=float, default=0.2, help="fraction of objects held out for validation")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the object split (shared by every model)")
+    p.add_argument("--source", choices=("rl", "synthesis", "both"), default="both",
+                   help="which records to train on: the PPO rollouts' (rl), the data engine's synthesis, heuristic "
+                        "and perturbation records (synthesis), or both (default)")
     p.add_argument("--bn-batches", type=int, default=10, help="training batches used to re-estimate the batch "
                                                                "norm statistics after each epoch (0: keep the "
                                                                "running averages)")
@@ -74,6 +81,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    from adadex_drake.data.dataset import set_default_source
     from adadex_drake.models.checkpoints import CheckpointError
     from adadex_drake.training.loop import train
     from adadex_drake.training.tasks import TrainConfig
@@ -82,6 +90,7 @@ def main(argv=None) -> int:
         import torch
         torch.set_num_threads(args.threads)
     command = shlex.join(["python", "-m", "adadex_drake.train", *argv])
+    previous_source = set_default_source(args.source)  # every model's datasets read only these records
     try:
         models = MODELS if args.model == "all" else (args.model,)
         if args.ablation and args.model == "all":
@@ -92,19 +101,22 @@ def main(argv=None) -> int:
                       "those are the base run's")
             models = tuple(m for m in models if applies_to(args.ablation, m))
         for m in models:
-            cfg = TrainConfig(model=m, data=args.data, out=args.out, epochs=args.epochs, seed=args.seed,
-                              batch_size=args.batch_size, lr=args.lr, workers=args.workers, ablation=args.ablation,
-                              max_train_samples=args.max_train_samples, device=args.device,
-                              model_config=args.model_config, adapter_target=args.adapter_target,
-                              lambda_cls=args.lambda_cls, classifier=args.classifier,
-                              val_fraction=args.val_fraction, split_seed=args.split_seed,
-                              bn_batches=args.bn_batches, command=command)
+            config_class = DiffuserTrainConfig if m in DIFFUSER_MODELS else TrainConfig  # DexDiffuser baselines
+            cfg = config_class(model=m, data=args.data, out=args.out, epochs=args.epochs, seed=args.seed,
+                               batch_size=args.batch_size, lr=args.lr, workers=args.workers, ablation=args.ablation,
+                               max_train_samples=args.max_train_samples, device=args.device,
+                               model_config=args.model_config, adapter_target=args.adapter_target,
+                               lambda_cls=args.lambda_cls, classifier=args.classifier,
+                               val_fraction=args.val_fraction, split_seed=args.split_seed,
+                               bn_batches=args.bn_batches, command=command)
             train(cfg)
     except (TrainingError, CheckpointError) as e:
         raise SystemExit(f"python -m adadex_drake.train: error: {e}") from None
     except KeyboardInterrupt:
         print("interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    finally:
+        set_default_source(previous_source)
     return 0
 
 

@@ -127,8 +127,7 @@ def test_every_method_is_registered_with_its_name():
                  "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
                  "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation"):
         assert METHODS[name].name == name
-    with pytest.raises(NotImplementedError, match="not implemented"):
-        check_method("diffuser", MethodContext())
+    check_method("diffuser", MethodContext())  # the shipped weights include the DexDiffuser baselines
     with pytest.raises(MethodError, match="unknown method 'adadex'.*adadexgrasp"):
         check_method("adadex", MethodContext())
 
@@ -138,6 +137,8 @@ def test_missing_weights_name_the_train_command(tmp_path):
     empty.mkdir()
     with pytest.raises(MethodError, match=r"python -m adadex_drake\.train"):
         check_method("adadexgrasp", MethodContext(weights=str(empty)))
+    with pytest.raises(MethodError, match="train diffuser"):
+        check_method("diffuser", MethodContext(weights=str(empty)))
     check_method("heuristic", MethodContext(weights=str(empty)))  # needs none
     weights = _tiny_weights(tmp_path / "run")
     check_method("adadexgrasp", MethodContext(weights=str(weights)))

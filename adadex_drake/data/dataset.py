@@ -8,6 +8,12 @@
   (28,) between the commanded grasps, distance ().
 
 The store is read into memory once (a 5,000-attempt store is ~0.5 GB as float32 arrays).
+
+Sources (`source=`, the record's ``source`` field, `adadex_drake.data.schema.SOURCES`): "rl" keeps the PPO
+rollouts' attempts, "synthesis" every other source (the data engine's synthesis, heuristic and perturbation
+records), "both" everything. Pairs are kept when both of their attempts are of the chosen sources. The
+object split is computed over the whole store, so it is the same whichever sources are chosen. `None`
+means the process default, `set_default_source` (what ``python -m adadex_drake.train --source`` sets).
 """
 
 import zlib
@@ -17,10 +23,36 @@ import torch
 from torch.utils.data import Dataset
 
 from adadex_drake.data.pairs import read_pairs
+from adadex_drake.data.schema import SOURCES
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.state import HandState
 
 SPLITS = ("train", "val", "all")
+SOURCE_SELECTIONS = ("both", "rl", "synthesis")
+_default_source = "both"
+
+
+def set_default_source(selection: str) -> str:
+    """Sets the source selection of datasets built without an explicit `source` (both, rl or synthesis);
+    returns the previous one (to restore it)."""
+    global _default_source
+    previous, _default_source = _default_source, _check_source(selection)
+    return previous
+
+
+def _check_source(selection: str) -> str:
+    if selection not in SOURCE_SELECTIONS:
+        raise ValueError(f"source must be one of {SOURCE_SELECTIONS}, got {selection!r}")
+    return selection
+
+
+def source_mask(source_codes: np.ndarray, selection: str) -> np.ndarray:
+    """Per attempt, whether its `source` code belongs to `selection` (both, rl, synthesis = every non-rl)."""
+    codes = np.asarray(source_codes)
+    if _check_source(selection) == "both":
+        return np.ones(len(codes), dtype=bool)
+    rl = codes == SOURCES["rl"]
+    return rl if selection == "rl" else ~rl
 
 
 def validation_objects(objects, val_fraction: float, seed: int) -> set:
@@ -37,11 +69,16 @@ def validation_objects(objects, val_fraction: float, seed: int) -> set:
 
 
 class _StoreRows:
-    def __init__(self, store, fields):
+    def __init__(self, store, fields, source: str | None = None):
         self.store = store if isinstance(store, AttemptStore) else AttemptStore(store)
-        self.rows, self.meta = self.store.read_all(fields=fields)
+        self.rows, self.meta = self.store.read_all(fields=list(dict.fromkeys([*fields, "source"])))
         if not self.meta:
             raise ValueError(f"{self.store.path} holds no attempts")
+        self.source = _check_source(source or _default_source)
+        self.in_source = source_mask(self.rows["source"], self.source)
+        if not self.in_source.any():
+            raise ValueError(f"{self.store.path} holds no attempts of source {self.source!r} "
+                             f"(sources here: {sorted(set(int(c) for c in self.rows['source']))}, codes {SOURCES})")
         self.objects = [m["object"] for m in self.meta]
         self.object_names = sorted(set(self.objects))
 
@@ -63,9 +100,10 @@ class GraspAttemptDataset(Dataset):
               "success")
 
     def __init__(self, store, split: str = "train", *, val_fraction: float = 0.2, seed: int = 0,
-                 successes_only: bool = False):
-        data = _StoreRows(store, self.FIELDS)
+                 successes_only: bool = False, source: str | None = None):
+        data = _StoreRows(store, self.FIELDS, source)
         idx, self.validation_objects = _split_indices(data.objects, split, val_fraction, seed)
+        idx = idx[data.in_source[idx]]
         if successes_only:
             idx = idx[data.rows["success"][idx].astype(bool)]
         self.indices = idx
@@ -101,11 +139,11 @@ class AdaptationPairDataset(Dataset):
     FIELDS = ("p_vt", "hand_cloud", "state", "target", "success")
 
     def __init__(self, store, split: str = "train", *, metric: str = "combined", val_fraction: float = 0.2,
-                 seed: int = 0):
-        data = _StoreRows(store, self.FIELDS)
+                 seed: int = 0, source: str | None = None):
+        data = _StoreRows(store, self.FIELDS, source)
         pairs = read_pairs(data.store, metric)
         idx, self.validation_objects = _split_indices(data.objects, split, val_fraction, seed)
-        keep = np.isin(pairs["fail"], idx)
+        keep = np.isin(pairs["fail"], idx) & data.in_source[pairs["fail"]] & data.in_source[pairs["success"]]
         f, s = pairs["fail"][keep], pairs["success"][keep]
         corr = pairs["correction"][keep]
         r = data.rows

@@ -14,7 +14,24 @@ method, so methods differ only in their decisions.
     intuitive-closed-loop-learned  LearnedGraspProposer        ContactCountJudge, MoveCloserCorrector
     analytic                  AnalyticGraspProposer            - (open loop)
     ablation-*                LearnedGraspProposer             classifier, adapter (some ablated models)
-    diffuser, diffuser-vt, ppo                                 TODO: raise NotImplementedError
+    ppo                       (heuristic grasp as the goal)    a PPO policy drives the hand at 10 Hz from
+                                                               proprioception, touch and the cloud
+                                                               (`MethodParts.episode`, adadex_drake.rl)
+    diffuser                  DiffuserGraspProposer            - (open loop): N BPS-diffusion samples, the
+                                                               vision evaluator's best (DexDiffuser)
+    diffuser-vt               DiffuserGraspProposer            EvaluatorJudge (visuo-tactile evaluator),
+                                                               EvaluatorGradientCorrector (DexDiffuser-VT)
+
+The DexDiffuser baselines (`adadex_drake.eval.diffuser_baseline`) read ``<weights>/diffuser``,
+``diffuser_evaluator`` (both) and ``diffuser_evaluator_vt`` (diffuser-vt), trained with
+``python -m adadex_drake.train diffuser|diffuser_evaluator|diffuser_evaluator_vt --data STORE --out RUN``;
+``MethodContext.diffuser_samples`` is N.
+
+A policy-driven method (``ppo``) has no proposer and sequencer: its `MethodParts.episode` runs the whole
+trial on the station (`adadex_drake.rl.policy.run_policy_episode`) and returns the same `EpisodeResult`,
+judged by the shared criterion of `adadex_drake.eval.success` after the same hold. Its policy is
+``MethodContext.ppo_policy`` (``--ppo-policy``: a run folder of ``python -m adadex_drake.rl train`` or a
+model .zip), else ``<weights>/ppo/``.
 
 Weights. ``MethodContext.weights`` is a folder that `adadex_drake.models.pretrained.load_models` reads
 (default: the shipped ``adadex_drake/assets/weights/``), e.g. ``runs/NAME`` written by
@@ -56,6 +73,8 @@ class MethodContext:
       tau, max_iterations: the closed loop's threshold and K (paper: 0.5 and 5).
       num_candidates: the learned proposer's K candidates (1: the model's deterministic grasp).
       analytic_candidates: grasps the analytic baseline optimises per trial.
+      ppo_policy: the ``ppo`` method's trained policy (run folder or .zip; None: ``<weights>/ppo/``).
+      diffuser_samples: grasps the DexDiffuser proposer samples and ranks per trial (N).
     """
 
     weights: str | None = None
@@ -65,6 +84,11 @@ class MethodContext:
     max_iterations: int = 5
     num_candidates: int = 1
     analytic_candidates: int = 16
+    ppo_policy: str | None = None
+    diffuser_samples: int = 16
+
+    def ppo_policy_path(self) -> Path:
+        return Path(self.ppo_policy).expanduser() if self.ppo_policy else self.weights_dir() / "ppo"
 
     def weights_dir(self) -> Path:
         from adadex_drake.models.pretrained import shipped_weights_dir
@@ -76,8 +100,13 @@ class MethodContext:
 
 @dataclass
 class MethodParts:
+    """What a method plugs into a trial: a proposer (and optional refinement) for `MakeGraspPipeline`, or,
+    for a policy-driven method, `episode(scenario, *, max_sim_time, push_test) -> EpisodeResult`, which runs
+    the whole trial itself (then `proposer` is None)."""
+
     proposer: object
     refinement: object = None
+    episode: Callable | None = None
 
 
 @dataclass(frozen=True)
@@ -94,6 +123,8 @@ class MethodSpec:
       paper: the paper's (seen, unseen objects, unseen categories) success rates, % (None: not in the paper).
       paper_name: the paper's row name.
       implemented: False for the documented placeholders (building them raises NotImplementedError).
+      check: optional (ctx, name) -> None raising MethodError when what the method needs besides `models`
+        is missing (the ``ppo`` policy); called by `check_method`.
     """
 
     name: str
@@ -105,6 +136,7 @@ class MethodSpec:
     paper: tuple[float, float, float] | None = None
     paper_name: str = ""
     implemented: bool = True
+    check: Callable | None = None
 
 
 # ---- model loading ----------------------------------------------------------------------------------
@@ -219,11 +251,60 @@ def _build_analytic(ctx, scenario, name):
                                              num_candidates=ctx.analytic_candidates, seed=ctx.seed % (2**31)))
 
 
-def _todo(what: str):
-    def build(ctx, scenario, name):
-        raise NotImplementedError(f"method {name!r} ({what}) is not implemented yet: it is a placeholder in "
-                                  "adadex_drake/eval/methods.py (see docs/evaluation.md, 'Not implemented')")
-    return build
+def _ppo_policy(ctx: MethodContext, name: str):
+    path = ctx.ppo_policy_path()
+    try:
+        from adadex_drake.rl.policy import PolicyNotFoundError, load_policy
+    except ImportError as e:  # gymnasium / stable-baselines3 missing
+        raise MethodError(f"method {name!r} needs gymnasium and stable-baselines3 ({e}); "
+                          "pip install gymnasium stable-baselines3") from None
+    try:
+        return load_policy(path)
+    except PolicyNotFoundError as e:
+        raise MethodError(f"method {name!r}: {e}") from None
+
+
+def _check_ppo(ctx, name):
+    _ppo_policy(ctx, name)
+
+
+def _build_ppo(ctx, scenario, name):
+    policy = _ppo_policy(ctx, name)
+
+    def episode(scenario, *, max_sim_time: float, push_test: bool):
+        from adadex_drake.rl.policy import run_policy_episode
+        return run_policy_episode(scenario, policy, max_sim_time=max_sim_time, push_test=push_test,
+                                  log=lambda *a: None)
+    return MethodParts(proposer=None, episode=episode)
+
+
+_DIFFUSER_MODELS = {"diffuser": ("diffuser", "diffuser_evaluator"),
+                    "diffuser-vt": ("diffuser", "diffuser_evaluator", "diffuser_evaluator_vt")}
+
+
+def _diffuser_model(ctx: MethodContext, name: str, method: str):
+    from adadex_drake.models.checkpoints import CheckpointError
+    from adadex_drake.models.pretrained import KINDS, _checkpoint
+    try:
+        return _cached_load(_checkpoint(ctx.weights_dir(), name), KINDS[name])
+    except CheckpointError as e:
+        raise MethodError(f"method {method!r} needs the trained {name!r} model: {e}, and pass --weights RUN "
+                          f"(the DexDiffuser models are not part of `train all`)") from None
+
+
+def _check_diffuser(ctx, name):
+    for m in _DIFFUSER_MODELS[name]:
+        _diffuser_model(ctx, m, name)
+
+
+def _build_diffuser(ctx, scenario, name):
+    from adadex_drake.eval.diffuser_baseline import (DiffuserGraspProposer, EvaluatorGradientCorrector,
+                                                     EvaluatorJudge)
+    diffuser, evaluator, *vt = (_diffuser_model(ctx, m, name) for m in _DIFFUSER_MODELS[name])
+    proposer = DiffuserGraspProposer(diffuser, evaluator, num_samples=ctx.diffuser_samples, seed=ctx.seed % (2**31))
+    if not vt:
+        return MethodParts(proposer)
+    return MethodParts(proposer, _refinement(scenario, ctx, EvaluatorJudge(vt[0]), EvaluatorGradientCorrector(vt[0])))
 
 
 def _with_name(fn, **kw):
@@ -264,15 +345,14 @@ def _registry() -> dict[str, MethodSpec]:
                    paper=(76, 71, 65), paper_name="Intuitive Closed-Loop"),
         MethodSpec("analytic", "grasp synthesis on the convex hull of the perceived cloud, open loop",
                    _build_analytic),
-        MethodSpec("diffuser", "TODO: DexDiffuser-style diffusion grasp sampler (no tactile)",
-                   _todo("a DexDiffuser-style generator"), paper=(71, 69, 55), paper_name="DexDiffuser",
-                   implemented=False),
-        MethodSpec("diffuser-vt", "TODO: DexDiffuser with tactile conditioning in refinement",
-                   _todo("DexDiffuser-VT"), closed_loop=True, paper=(75, 71, 57), paper_name="DexDiffuser-VT",
-                   implemented=False),
-        MethodSpec("ppo", "TODO: PPO policy on the visuo-tactile inputs (UniDexGrasp (PPO))",
-                   _todo("a PPO policy"), closed_loop=True, paper=(52, 46, 40), paper_name="UniDexGrasp (PPO)",
-                   implemented=False),
+        MethodSpec("diffuser", "DexDiffuser: BPS-conditioned diffusion samples ranked by a BPS evaluator, open loop",
+                   _build_diffuser, paper=(71, 69, 55), paper_name="DexDiffuser", check=_check_diffuser),
+        MethodSpec("diffuser-vt", "DexDiffuser-VT: as diffuser, then a visuo-tactile evaluator judges the pre-lift "
+                   "grasp and refines it by gradient ascent", _build_diffuser, closed_loop=True,
+                   paper=(75, 71, 57), paper_name="DexDiffuser-VT", check=_check_diffuser),
+        MethodSpec("ppo", "goal-conditioned PPO policy on proprioception, touch and cloud features "
+                   "(UniDexGrasp (PPO)); goal: the heuristic grasp", _build_ppo, paper=(52, 46, 40),
+                   paper_name="UniDexGrasp (PPO)", check=_check_ppo),
     ]
     for name, (abl, row, paper) in ABLATION_METHODS.items():
         m.append(MethodSpec(name, f"ablation {abl}: adadexgrasp with the {abl} models", _with_name(
@@ -304,6 +384,8 @@ def check_method(name: str, ctx: MethodContext) -> None:
     spec = get_method(name)
     if not spec.implemented:
         spec.build(ctx, None, name)  # raises NotImplementedError with the message
+    if spec.check is not None:
+        spec.check(ctx, name)
     for m in spec.models:
         if spec.ablation:
             _ablation_model(ctx, m, spec.ablation, name)

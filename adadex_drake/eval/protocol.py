@@ -203,11 +203,17 @@ def run_trial(task: TrialTask) -> dict:
         scenario = _scenario_for(task)
         ctx = dataclasses.replace(task.context, seed=t.seed)
         parts = build_method(t.method, ctx, scenario)
-        pipeline = MakeGraspPipeline(scenario, proposer=parts.proposer, refinement=parts.refinement)
-        rec["build_time"] = time.perf_counter() - wall0
-        rec["object_size"] = float(pipeline.station.object_model.max_dimension)
-        result = run_episode(scenario, pipeline=pipeline, max_sim_time=task.max_sim_time,
-                             push_test=task.push_test, log=lambda *a: None)
+        pipeline = None
+        if parts.episode is not None:  # a policy-driven method (ppo) runs the whole trial itself
+            result = parts.episode(scenario, max_sim_time=task.max_sim_time, push_test=task.push_test)
+            rec["build_time"] = result.extras.get("build_time")
+            rec["object_size"] = result.extras.get("object_size")
+        else:
+            pipeline = MakeGraspPipeline(scenario, proposer=parts.proposer, refinement=parts.refinement)
+            rec["build_time"] = time.perf_counter() - wall0
+            rec["object_size"] = float(pipeline.station.object_model.max_dimension)
+            result = run_episode(scenario, pipeline=pipeline, max_sim_time=task.max_sim_time,
+                                 push_test=task.push_test, log=lambda *a: None)
     except Exception as e:  # recorded, not raised: one broken trial must not stop an evaluation
         rec.update(reason=f"error: {type(e).__name__}: {e}", error=traceback.format_exc(limit=8),
                    wall_time=time.perf_counter() - wall0)
@@ -217,7 +223,7 @@ def run_trial(task: TrialTask) -> dict:
     intensity = np.asarray(result.tactile_intensity, dtype=float)
     touching = force > threshold
     ex = result.extras
-    closed = pipeline.refinement is not None
+    closed = pipeline is not None and pipeline.refinement is not None
     iterations = int(ex.get("iterations", 0)) if closed else None
     rec.update(
         success=bool(result.success), reason=result.reason, timeline=[[s, float(tt)] for s, tt in result.timeline],
@@ -340,7 +346,7 @@ def _run_on_ray(tasks: list[TrialTask], address: str, workers: int):
 # ---- the run's configuration ------------------------------------------------------------------------
 #: config.json fields that must match to resume into an existing output folder.
 COMPARABLE = ("seed", "contact", "scenario_sha256", "weights", "ablation_weights", "tau", "max_iterations",
-              "num_candidates", "analytic_candidates", "max_sim_time", "push_test")
+              "num_candidates", "analytic_candidates", "max_sim_time", "push_test", "ppo_policy")
 
 
 @dataclass
@@ -358,6 +364,7 @@ class EvalConfig:
     analytic_candidates: int = 16
     max_sim_time: float = 40.0
     push_test: bool = False
+    ppo_policy: str | None = None
     methods: list = field(default_factory=list)
     objects: list = field(default_factory=list)  # [EvalObject as dict]
     trials_per_object: int = 10
@@ -366,7 +373,7 @@ class EvalConfig:
     def context(self) -> MethodContext:
         return MethodContext(weights=self.weights, ablation_weights=self.ablation_weights, tau=self.tau,
                              max_iterations=self.max_iterations, num_candidates=self.num_candidates,
-                             analytic_candidates=self.analytic_candidates)
+                             analytic_candidates=self.analytic_candidates, ppo_policy=self.ppo_policy)
 
     def as_json(self) -> dict:
         d = dataclasses.asdict(self)

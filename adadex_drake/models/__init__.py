@@ -5,6 +5,7 @@
 - `classifier.GraspClassifier` f_theta: (P_vt, hand cloud, s) -> success logit; `classification_metrics`.
 - `image_classifier.ImageGraspClassifier`: the "w/o PC" ablation on rendered tactile images.
 - `adapter.GraspAdapter` g_phi: diffusion model of the correction Δs given (P_vt^f, s^f).
+- `diffuser.BPSGraspDiffuser` / `diffuser.BPSGraspEvaluator`: the DexDiffuser baselines (BPS encoding in `bps`).
 - `checkpoints`: `save_checkpoint` / `load_checkpoint` (safetensors + JSON).
 - `pointnet2`: the PointNet++ building blocks; `state_torch`: rotations and s (+) Δs in torch.
 
@@ -25,6 +26,8 @@ _EXPORTS = {
     "make_success_prob": "adapter",
     "apply_correction_torch": "state_torch",
     "correction_between_torch": "state_torch",
+    "BPSGraspDiffuser": "diffuser",
+    "BPSGraspEvaluator": "diffuser",
     "CheckpointError": "checkpoints",
     "load_checkpoint": "checkpoints",
     "save_checkpoint": "checkpoints",

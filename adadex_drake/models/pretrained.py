@@ -2,8 +2,10 @@
 
 A weights folder holds one checkpoint per model: `cmap`, `pose`, `classifier`, `adapter` (each a
 `.safetensors` + `.json` pair written by `adadex_drake.models.checkpoints.save_checkpoint`), and a
-`TRAINING.md` saying how they were made. `python -m adadex_drake.train all ... --out runs/NAME` writes
-`runs/NAME/<model>/best.*`; `load_models("runs/NAME")` reads either layout.
+`TRAINING.md` saying how they were made; the DexDiffuser baselines add `diffuser`, `diffuser_evaluator`
+and `diffuser_evaluator_vt` (`export_weights(run, names=DIFFUSER_NAMES)`).
+`python -m adadex_drake.train all ... --out runs/NAME` writes `runs/NAME/<model>/best.*`;
+`load_models("runs/NAME")` reads either layout.
 """
 
 from dataclasses import dataclass
@@ -11,9 +13,16 @@ from importlib import resources
 from pathlib import Path
 
 from adadex_drake.data.schema import NUM_OBJECT_POINTS
+from adadex_drake.models import diffuser  # noqa: F401 (registers the DexDiffuser baselines' kinds)
 from adadex_drake.models.checkpoints import CheckpointError, load_checkpoint
 
-KINDS = {"cmap": "contact_map", "pose": "pose_generator", "classifier": "classifier", "adapter": "adapter"}
+KINDS = {"cmap": "contact_map", "pose": "pose_generator", "classifier": "classifier", "adapter": "adapter",
+         # The DexDiffuser baselines (`adadex_drake.models.diffuser`; methods diffuser, diffuser-vt):
+         "diffuser": "diffuser", "diffuser_evaluator": "diffuser_evaluator",
+         "diffuser_evaluator_vt": "diffuser_evaluator"}
+
+
+DIFFUSER_NAMES = ("diffuser", "diffuser_evaluator", "diffuser_evaluator_vt")
 
 
 def shipped_weights_dir() -> Path:

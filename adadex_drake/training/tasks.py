@@ -36,7 +36,7 @@ Validation metrics and the trivial reference each must beat (``baseline_*`` keys
 - adapter: the pair distance d between the seeded DDIM sample (at the model's deployed
   ``inference_temperature``) applied to the failure and the success, and its terms, vs applying no
   correction (and the training-mean correction); the same d at temperatures 0, 0.5 and 1
-  (``val_d_t0`` ...); d of the mean of 8 samples
+  (``val_d_t0`` ...); d of the mean of 8 unit-temperature samples
   (``val_d_mean8``, an estimate of the conditional mean); and the frozen classifier's mean P(success) before / after the
   sampled correction (and at the true correction).
 """
@@ -87,21 +87,24 @@ DEFAULTS = {
     "cmap": Defaults(32, 1e-3, 30),
     "pose": Defaults(32, 1e-3, 30),
     "classifier": Defaults(128, 3e-4, 20),
-    # The adapter: batch 64 / lr 3e-4, not the paper's 256 / 1e-4: 256 leaves ~5 steps an epoch on the
+    # The adapter: batch 64 / lr 1e-3, not the paper's 256 / 1e-4: 256 leaves ~5 steps an epoch on the
     # ~1,200 training pairs of a 5,000-attempt store (the paper's data is orders of magnitude larger).
-    "adapter": Defaults(64, 3e-4, 40),
+    "adapter": Defaults(64, 1e-3, 40),
 }
 
 _SA = [[32, 0.03, 8, [16, 16]], [8, 0.08, 8, [32, 32]]]
 _HAND_SA = [[16, 0.05, 8, [16, 16]], [8, 0.1, 8, [32, 32]]]
 _GLOBAL = [32, 64]
 MODEL_PRESETS: dict[str, dict[str, dict]] = {
-    # The adapter is deployed at temperature 0 (DDIM's deterministic path from x_T = 0, ~ the conditional
-    # mode): see `adadex_drake.models.adapter` on why full-temperature draws land farther than no correction.
+    # The adapter is deployed at temperature 0 with one DDIM step: the x0-prediction from x_T = 0 at the
+    # last timestep, where x_T carries no information about x0, i.e. the network's MMSE estimate
+    # E[Δs | P_vt^f, s^f, s_g^f]. See `adadex_drake.models.adapter` on why unit-temperature draws land
+    # farther than no correction; the 10-step path from x_T = 0 feeds the denoiser noise-free x_t that it
+    # never saw in training and drifted (validation d 2.72 vs 2.53 for the one-step estimate, epoch 2).
     # Its encoder is smaller than the other models' (64/16 centroids, widths to 128): the ~1,200 parent
     # pairs of a 5,000-attempt store overfit the full encoder within a few epochs, and most of what can be
     # predicted comes from the states (see `adadex_drake.models.adapter`); it also trains ~4x faster.
-    "default": {"adapter": dict(inference_temperature=0.0, condition_on_target=True,
+    "default": {"adapter": dict(inference_temperature=0.0, num_inference_steps=1, condition_on_target=True,
                                 sa=[[64, 0.04, 16, [32, 32, 64]], [16, 0.10, 16, [64, 64, 128]]],
                                 global_widths=[128, 128], state_widths=[128, 128], cond_dim=128, hidden=128,
                                 num_blocks=3)},
@@ -119,29 +122,31 @@ MODEL_PRESETS: dict[str, dict[str, dict]] = {
 _CONFIG_KEYS = ("cmap", "pose", "classifier", "image_classifier", "adapter")
 
 
-def resolve_model_config(value: str | dict | None) -> dict[str, dict]:
+def resolve_model_config(value: str | dict | None, presets: dict[str, dict[str, dict]] = MODEL_PRESETS,
+                         keys: tuple[str, ...] = _CONFIG_KEYS) -> dict[str, dict]:
     """``--model-config``: a preset name (default, tiny), a JSON object or a JSON file, mapping a model
-    (cmap, pose, classifier, image_classifier, adapter) to constructor keyword arguments."""
+    (cmap, pose, classifier, image_classifier, adapter; or the given ``keys``) to constructor keyword
+    arguments. ``presets`` / ``keys``: another model family's (the DexDiffuser tasks pass theirs)."""
     if value is None or value == "":
         value = "default"
     if isinstance(value, dict):
         cfg = value
-    elif value in MODEL_PRESETS:
-        cfg = MODEL_PRESETS[value]
+    elif value in presets:
+        cfg = presets[value]
     else:
         text = value
         if not value.lstrip().startswith("{"):
             path = Path(value)
             if not path.is_file():
-                raise TrainingError(f"--model-config {value!r} is not a preset ({', '.join(MODEL_PRESETS)}), "
+                raise TrainingError(f"--model-config {value!r} is not a preset ({', '.join(presets)}), "
                                     "a JSON object or a JSON file")
             text = path.read_text()
         try:
             cfg = json.loads(text)
         except json.JSONDecodeError as e:
             raise TrainingError(f"--model-config is not valid JSON: {e}") from e
-    if not isinstance(cfg, dict) or any(k not in _CONFIG_KEYS or not isinstance(v, dict) for k, v in cfg.items()):
-        raise TrainingError(f"--model-config must map model names ({', '.join(_CONFIG_KEYS)}) to keyword "
+    if not isinstance(cfg, dict) or any(k not in keys or not isinstance(v, dict) for k, v in cfg.items()):
+        raise TrainingError(f"--model-config must map model names ({', '.join(keys)}) to keyword "
                             f"dicts, got {cfg!r}")
     return {k: dict(v) for k, v in cfg.items()}
 
@@ -760,7 +765,7 @@ class AdapterTask(Task):
             # The mean of several samples estimates the conditional mean E[Δs | P_vt^f, s^f]: it shows
             # whether the model learned the direction of the correction even where single draws, which
             # carry the spread of the learned distribution, land farther than no correction at all.
-            mean = model.sample(b["p_vt_f"], b["state_f"], num_samples=_MEAN_OF, **cond_kw).mean(1)
+            mean = model.sample(b["p_vt_f"], b["state_f"], num_samples=_MEAN_OF, temperature=1.0, **cond_kw).mean(1)
             errs_pred.append(state_errors(apply_correction_torch(base, delta, model.lower, model.upper), goal))
             errs_mean.append(state_errors(apply_correction_torch(base, mean, model.lower, model.upper), goal))
             errs_zero.append(state_errors(base, goal))
