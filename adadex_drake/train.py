@@ -108,7 +108,7 @@ def main(argv=None) -> int:
                                model_config=args.model_config, adapter_target=args.adapter_target,
                                lambda_cls=args.lambda_cls, classifier=args.classifier,
                                val_fraction=args.val_fraction, split_seed=args.split_seed,
-                               bn_batches=args.bn_batches, command=command)
+                               bn_batches=args.bn_batches, source=args.source, command=command)
             train(cfg)
     except (TrainingError, CheckpointError) as e:
         raise SystemExit(f"python -m adadex_drake.train: error: {e}") from None

@@ -138,3 +138,29 @@ def test_ppo_method_runs_the_policy_in_the_evaluation_protocol(run, tmp_path):
     assert rec["success"] is False and rec["reason"].startswith("object not lifted")  # 64 steps of training
     assert rec["closed_loop"] is False and rec["object_size"] > 0
     assert [s for s, _ in rec["timeline"]] == ["policy", "hold", "done"]
+
+
+def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(TINY)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "adadex_drake.rl", "train", "--objects", "box_00", "--steps", "100000", "--envs", "1",
+           "--out", str(out), "--seed", "0", "--config", str(cfg)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 300  # start-up (imports, station build, first render) is slow on a loaded machine
+    while time.time() < deadline and proc.poll() is None and not (out / "checkpoints" / "ppo_32_steps.zip").exists():
+        time.sleep(0.5)
+    assert proc.poll() is None, f"training exited early with {proc.returncode}"
+    assert (out / "checkpoints" / "ppo_32_steps.zip").exists(), "no checkpoint within 300 s"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 130
+    ckpt, steps = latest_checkpoint(out)
+    assert ckpt is not None and steps >= 32
+    summary = train(_tiny(), out=out, steps=steps + 16, envs=1, seed=0, log=lambda *a: None)
+    assert summary["steps"] == steps + 16

@@ -13,7 +13,7 @@ Run folder:
     OUT/summary.json                final numbers: rolling training success rate, deterministic evaluation
 
 Resumable: run the same command again and it loads the latest checkpoint and continues counting steps
-(SB3 `reset_num_timesteps=False`); Ctrl-C writes a checkpoint first. A finished run is a no-op that prints
+(SB3 `reset_num_timesteps=False`); Ctrl-C, SIGINT or SIGTERM writes a checkpoint first. A finished run is a no-op that prints
 its summary. Workers are spawned (Drake, VTK and torch do not survive a fork) with one torch thread each.
 """
 
@@ -22,6 +22,7 @@ import os
 import platform
 import re
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -233,6 +234,7 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
     model.set_logger(Logger(str(out / "logs"), [CSVOutputFormat(str(out / "logs" / f"progress-{done_steps}.csv"))]))
     wall0 = time.perf_counter()
     remaining = steps - model.num_timesteps
+    restore = _interrupt_on_signals()
     try:
         if remaining > 0:
             model.learn(total_timesteps=remaining, callback=_callbacks(out, cfg, steps), reset_num_timesteps=False)
@@ -241,6 +243,8 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
         venv.close()
         log(f"interrupted at {model.num_timesteps} steps; checkpoint written, run the same command to resume")
         raise
+    finally:
+        restore()
     save_model_atomic(model, final)
     plot_curve(out)
     train_rate = float(np.mean(model.ep_success_buffer)) if model.ep_success_buffer else float("nan")
@@ -259,6 +263,20 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
     write_json_atomic(summary_path, _json_safe(summary))
     log(f"done: {json.dumps(_brief(summary))}")
     return summary
+
+
+def _interrupt_on_signals():
+    """SIGTERM, and SIGINT even where the shell started the job with SIGINT ignored (a background job of a
+    non-interactive shell), raise KeyboardInterrupt, so `kill` checkpoints the run. Returns a restorer."""
+    import signal
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    return lambda: [signal.signal(sig, h) for sig, h in old.items()]
 
 
 def _brief(summary: dict) -> dict:

@@ -168,6 +168,7 @@ class TrainConfig:
     device: str = "cpu"
     model_config: dict = field(default_factory=dict)
     adapter_target: str = "target"
+    source: str = "both"  # which records the datasets read: both, rl or synthesis (`data.dataset`)
     lambda_cls: float = 0.1
     classifier: str | None = None
     val_fraction: float = 0.2
@@ -297,7 +298,9 @@ class Task:
         c = self.cfg
         return {"model": c.model, "ablation": c.ablation, "seed": c.seed, "batch_size": c.batch_size,
                 "lr": c.lr, "max_train_samples": c.max_train_samples, "val_fraction": c.val_fraction,
-                "split_seed": c.split_seed, "bn_batches": c.bn_batches, "data": str(Path(c.data).resolve())}
+                "split_seed": c.split_seed, "bn_batches": c.bn_batches, "data": str(Path(c.data).resolve()),
+                # only when filtered, so runs made before --source existed (all records) still resume
+                **({"source": c.source} if c.source != "both" else {})}
 
     # -- data --
     def _attempts(self, split: str, successes_only: bool) -> GraspAttemptDataset:
