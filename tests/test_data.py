@@ -232,7 +232,7 @@ def test_datasets_split_by_object(tmp_path):
         rows["state"][:, 3:7] = [1, 0, 0, 0]
         rows["success"][:] = [True, False, False]
         store.write_shard(f"{name}__0000", rows, dict(_attrs(name), category=name.split("_")[0]))
-    write_pairs(store, "combined")
+    write_pairs(store, "combined", PAPER_PAIRING)  # random states: no distance bound
     train = GraspAttemptDataset(store, "train", val_fraction=0.4)
     val = GraspAttemptDataset(store, "val", val_fraction=0.4)
     assert len(train) + len(val) == 15 and len(val) > 0
