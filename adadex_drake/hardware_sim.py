@@ -51,20 +51,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from adadex_drake.scenario import load_scenario
+    from adadex_drake.scenario import scenario_from_cli
 
     try:
-        scenario = load_scenario(filename=args.scenario)
-        if args.object:
-            scenario.object = args.object
-        scenario.object_scale = args.scale
-        scenario.seed = args.seed
-        scenario.point_cloud.seed = args.seed
-        if args.contact:
-            scenario.contact = args.contact
-        if args.lcm_url is not None:
-            scenario.hardware.lcm_url = args.lcm_url
-        scenario.validate()
+        scenario = scenario_from_cli(args)
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

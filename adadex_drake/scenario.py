@@ -118,3 +118,19 @@ def load_scenario(*, filename: str | Path | None = None, data: str | None = None
     else:
         scenario = yaml_load_typed(schema=Scenario, data=data, defaults=Scenario())
     return scenario.validate()
+
+
+def scenario_from_cli(args, *, default_object: str | None = None) -> Scenario:
+    """The scenario of a command line with the usual options (``--scenario``, ``--object``, ``--scale``,
+    ``--seed``, ``--contact``, optionally ``--lcm-url``): the file's, overridden by the options, validated.
+    Raises ValueError, FileNotFoundError or KeyError on bad input (the commands print it and exit 2)."""
+    scenario = load_scenario(filename=args.scenario)
+    scenario.object = args.object or scenario.object or default_object
+    scenario.object_scale = args.scale
+    scenario.seed = args.seed
+    scenario.point_cloud.seed = args.seed
+    if args.contact:
+        scenario.contact = args.contact
+    if getattr(args, "lcm_url", None) is not None:
+        scenario.hardware.lcm_url = args.lcm_url
+    return scenario.validate()

@@ -62,19 +62,10 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --lcm-url needs --hardware", file=sys.stderr)
         return 2
 
-    from adadex_drake.scenario import load_scenario
+    from adadex_drake.scenario import scenario_from_cli
 
     try:
-        scenario = load_scenario(filename=args.scenario)
-        scenario.object = args.object or scenario.object or DEFAULT_OBJECT
-        scenario.object_scale = args.scale
-        scenario.seed = args.seed
-        scenario.point_cloud.seed = args.seed
-        if args.contact:
-            scenario.contact = args.contact
-        if args.lcm_url is not None:
-            scenario.hardware.lcm_url = args.lcm_url
-        scenario.validate()
+        scenario = scenario_from_cli(args, default_object=DEFAULT_OBJECT)
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

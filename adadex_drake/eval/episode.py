@@ -121,11 +121,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     status = status_port.Eval(seq_ctx)
     sim_wall = time.perf_counter() - sim_wall0
     if meshcat is not None and record:
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
-        with open(record, "w") as f:
-            f.write(meshcat.StaticHtml())
-        log(f"wrote MeshCat replay {record}")
+        save_replay(meshcat, record, log)
 
     X_WO = station.object_pose(st_ctx)
     rise = float(X_WO.translation()[2] - X_WO0.translation()[2])
@@ -216,6 +212,15 @@ def _draw_probability(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
     colour = Rgba(0.2, 0.8, 0.2, 0.9) if y > tau else Rgba(0.9, 0.2, 0.2, 0.9)
     meshcat.SetObject("/refinement/probability", Box(0.02, 0.02, max(0.1 * y, 1e-3)), colour)
     meshcat.SetTransform("/refinement/probability", RigidTransform([0.25, -0.25, 0.05 * y]))
+
+
+def save_replay(meshcat: Meshcat, path: str, log=print) -> None:
+    """Stops MeshCat's recording and writes it as a standalone HTML replay at `path`."""
+    meshcat.StopRecording()
+    meshcat.PublishRecording()
+    with open(path, "w") as f:
+        f.write(meshcat.StaticHtml())
+    log(f"wrote MeshCat replay {path}")
 
 
 def draw_cloud(meshcat: Meshcat, station, st_ctx) -> None:

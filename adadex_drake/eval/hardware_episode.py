@@ -30,7 +30,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.diagrams.hardware_station import HardwareGraspStation, MakeHardwareStation
 from adadex_drake.diagrams.pipeline import GraspPipeline
-from adadex_drake.eval.episode import PARK_POSITION_W, EpisodeResult, draw_cloud, refinement_extras
+from adadex_drake.eval.episode import PARK_POSITION_W, EpisodeResult, draw_cloud, refinement_extras, save_replay
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
 from adadex_drake.hand.state import HandState
 from adadex_drake.scenario import Scenario
@@ -167,11 +167,7 @@ def run_hardware_episode(scenario: Scenario, *, pipeline: GraspPipeline, meshcat
     status = status_port.Eval(seq_ctx)
     sim_wall = time.perf_counter() - sim_wall0
     if meshcat is not None and record:
-        meshcat.StopRecording()
-        meshcat.PublishRecording()
-        with open(record, "w") as f:
-            f.write(meshcat.StaticHtml())
-        log(f"wrote MeshCat replay {record}")
+        save_replay(meshcat, record, log)
 
     # 5. Judge.
     rise, slip, slip_angle = np.nan, np.inf, np.inf
