@@ -73,7 +73,10 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--steps", type=int, default=10, help="DDIM steps of the adapter")
+    ap.add_argument("--steps", type=int, help="DDIM steps of the adapter (default: its config's, 10 untrained)")
+    ap.add_argument("--weights", nargs="?", const="shipped",
+                    help="time trained models: a weights folder, or no value for the shipped ones (default: "
+                         "untrained models of the constructors' default sizes)")
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--hand-points", type=int, default=512)
     args = ap.parse_args(argv)
@@ -82,12 +85,19 @@ def main(argv=None) -> int:
     p_obj, p_vt, hand, state, cmap = _inputs(args.points, args.hand_points)
     cm, pg = ContactMapModel().eval(), GraspPoseGenerator().eval()
     cl, ad, ic = GraspClassifier().eval(), GraspAdapter().eval(), ImageGraspClassifier().eval()
+    if args.weights:
+        from adadex_drake.models.pretrained import load_models
+        m = load_models(None if args.weights == "shipped" else args.weights)
+        cm, pg, cl, ad = m.contact_map.eval(), m.pose.eval(), m.classifier.eval(), m.adapter.eval()
+    args.steps = args.steps or ad.config["num_inference_steps"]
+    # The adapter's other conditioning input, when it has one: the failed commanded grasp.
+    target = state if ad.config.get("condition_on_target") else None
     gen = torch.Generator()
 
     def refine_iteration():
         prob = cl.predict_proba(p_vt, hand, state)
         gen.manual_seed(0)
-        return prob, ad.refine(p_vt, state, num_steps=args.steps, generator=gen)
+        return prob, ad.refine(p_vt, state, num_steps=args.steps, generator=gen, target=target)
 
     cases = [
         ("contact map h_psi1", lambda: cm.predict(p_obj)),
@@ -95,7 +105,7 @@ def main(argv=None) -> int:
         ("generation (cmap + pose)", lambda: pg(p_obj, cm.predict(p_obj)[1])),
         ("classifier f_theta", lambda: cl.predict_proba(p_vt, hand, state)),
         (f"adapter g_phi ({args.steps} DDIM steps)",
-         lambda: ad.sample(p_vt, state, num_steps=args.steps, generator=gen.manual_seed(0))),
+         lambda: ad.sample(p_vt, state, num_steps=args.steps, generator=gen.manual_seed(0), target=target)),
         ("image classifier (render + CNN)", lambda: ic.predict_proba(p_vt, None, state)),
         ("refinement iteration (cls + adapter)", refine_iteration),
     ]
