@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.sensors import CameraConfig
 
@@ -19,6 +18,7 @@ from adadex_drake.hardware_config import HardwareConfig
 from adadex_drake.perception_config import PointCloudConfig
 from adadex_drake.systems.grasp_sequencer import SequencerConfig
 from adadex_drake.tactile_config import TactileConfig
+from adadex_drake.yaml_config import load_typed_config
 
 CONTACT_MODELS = {
     # Our names -> Drake's contact_model strings.
@@ -108,16 +108,8 @@ def default_scenario_path() -> Path:
 
 def load_scenario(*, filename: str | Path | None = None, data: str | None = None) -> Scenario:
     """Reads a Scenario from a YAML file or string (defaults fill what is missing) and validates it."""
-    if filename is None and data is None:
-        filename = default_scenario_path()
-    if filename is not None:
-        path = Path(filename)
-        if not path.exists():
-            raise FileNotFoundError(f"scenario file {path} does not exist")
-        scenario = yaml_load_typed(schema=Scenario, filename=str(path), defaults=Scenario())
-    else:
-        scenario = yaml_load_typed(schema=Scenario, data=data, defaults=Scenario())
-    return scenario.validate()
+    return load_typed_config(Scenario, filename=filename, data=data, default_path=default_scenario_path(),
+                             what="scenario file")
 
 
 def scenario_from_cli(args, *, default_object: str | None = None) -> Scenario:

@@ -110,12 +110,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             drawn_prelifts = prelifts  # every iteration of the closed loop: P_vt and the classifier's y_k
             _draw_touch(meshcat, station, st_ctx, scenario)
             _draw_probability(meshcat, pipeline, ctx)
-        if mode in (Mode.PRE_LIFT, Mode.LIFT) and "pre_lift" not in marks:
-            marks["pre_lift"] = (ctx.get_time(), _X_PO(station, st_ctx))
-            tactile = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
-                       station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
-        if mode == Mode.HOLD and "hold" not in marks:
-            marks["hold"] = (ctx.get_time(), _X_PO(station, st_ctx))
+        touch = mark_stage(marks, mode, ctx.get_time(), lambda: _X_PO(station, st_ctx), station, st_ctx)
+        tactile = touch if touch is not None else tactile
         if mode in (Mode.DONE, Mode.FAILED):
             break
     status = status_port.Eval(seq_ctx)
@@ -212,6 +208,19 @@ def _draw_probability(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
     colour = Rgba(0.2, 0.8, 0.2, 0.9) if y > tau else Rgba(0.9, 0.2, 0.2, 0.9)
     meshcat.SetObject("/refinement/probability", Box(0.02, 0.02, max(0.1 * y, 1e-3)), colour)
     meshcat.SetTransform("/refinement/probability", RigidTransform([0.25, -0.25, 0.05 * y]))
+
+
+def mark_stage(marks: dict, mode, t: float, X_PO, station, st_ctx):
+    """Notes the first pre-lift and hold moments as (t, X_PO()) in `marks`; returns the pads' (force,
+    intensity) at the first pre-lift moment, else None."""
+    touch = None
+    if mode in (Mode.PRE_LIFT, Mode.LIFT) and "pre_lift" not in marks:
+        marks["pre_lift"] = (t, X_PO())
+        touch = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
+                 station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
+    if mode == Mode.HOLD and "hold" not in marks:
+        marks["hold"] = (t, X_PO())
+    return touch
 
 
 def save_replay(meshcat: Meshcat, path: str, log=print) -> None:

@@ -30,7 +30,8 @@ from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.diagrams.hardware_station import HardwareGraspStation, MakeHardwareStation
 from adadex_drake.diagrams.pipeline import GraspPipeline
-from adadex_drake.eval.episode import PARK_POSITION_W, EpisodeResult, draw_cloud, refinement_extras, save_replay
+from adadex_drake.eval.episode import (PARK_POSITION_W, EpisodeResult, draw_cloud, mark_stage, refinement_extras,
+                                       save_replay)
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
 from adadex_drake.hand.state import HandState
 from adadex_drake.scenario import Scenario
@@ -156,12 +157,8 @@ def run_hardware_episode(scenario: Scenario, *, pipeline: GraspPipeline, meshcat
             fault = f"hardware fault {code.name}: {reason}"
             break
         mode = status_port.Eval(seq_ctx).mode
-        if mode in (Mode.PRE_LIFT, Mode.LIFT) and "pre_lift" not in marks:
-            marks["pre_lift"] = (ctx.get_time(), X_PO() if has_truth else None)
-            tactile = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
-                       station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
-        if mode == Mode.HOLD and "hold" not in marks:
-            marks["hold"] = (ctx.get_time(), X_PO() if has_truth else None)
+        touch = mark_stage(marks, mode, ctx.get_time(), lambda: X_PO() if has_truth else None, station, st_ctx)
+        tactile = touch if touch is not None else tactile
         if mode in (Mode.DONE, Mode.FAILED):
             break
     status = status_port.Eval(seq_ctx)

@@ -263,7 +263,8 @@ class GraspAdapter(GraspModel):
     def sample(self, p_vt: torch.Tensor, state: torch.Tensor, *, num_samples: int = 1,
                num_steps: int | None = None, generator: torch.Generator | None = None, eta: float = 0.0,
                sampler: str = "ddim", guidance: SuccessProb | None = None, guidance_scale: float = 0.0,
-               temperature: float | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
+               temperature: float | None = None, target: torch.Tensor | None = None,
+               condition: torch.Tensor | None = None) -> torch.Tensor:
         """Draws corrections Δs.
 
         Args:
@@ -276,13 +277,18 @@ class GraspAdapter(GraspModel):
             each step's predicted clean sample along ∇_{x0} log P(success) (normalised Δs units).
           temperature: scale of the initial noise x_T (default the config's ``inference_temperature``).
           target: (B, 29) the failed commanded grasp s_g^f (required with ``condition_on_target``).
+          condition: (B, cond_dim) `condition(p_vt, state, target)` computed already (several draws for
+            the same inputs encode P_vt once); p_vt and state are still needed for guidance.
 
         Returns:
           Δs in physical units (m, rad).
         """
         num_steps = num_steps or self.config["num_inference_steps"]
-        with torch.no_grad():
-            cond = self.condition(p_vt, state, target)
+        if condition is not None:
+            cond = condition
+        else:
+            with torch.no_grad():
+                cond = self.condition(p_vt, state, target)
         B = cond.shape[0]
         if num_samples > 1:
             cond = cond.repeat_interleave(num_samples, dim=0)

@@ -17,6 +17,8 @@ from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from adadex_drake.yaml_config import load_typed_config
+
 
 @dataclass
 class RewardConfig:
@@ -148,16 +150,8 @@ def default_rl_config_path() -> Path:
 
 def load_rl_config(*, filename=None, data: str | None = None) -> RLConfig:
     """Reads an RLConfig from a YAML file or string (defaults fill what is missing) and validates it."""
-    if filename is None and data is None:
-        filename = default_rl_config_path()
-    if filename is not None:
-        path = Path(filename)
-        if not path.exists():
-            raise FileNotFoundError(f"RL config file {path} does not exist")
-        cfg = yaml_load_typed(schema=RLConfig, filename=str(path), defaults=RLConfig())
-    else:
-        cfg = yaml_load_typed(schema=RLConfig, data=data, defaults=RLConfig())
-    return cfg.validate()
+    return load_typed_config(RLConfig, filename=filename, data=data, default_path=default_rl_config_path(),
+                             what="RL config file")
 
 
 def env_config_from_yaml(text: str) -> EnvConfig:

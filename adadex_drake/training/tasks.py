@@ -759,7 +759,9 @@ class AdapterTask(Task):
         errs_temp = {t: [] for t in _TEMPERATURES}
         for batch in loader:
             b = self.prepare(batch, device)
-            cond_kw = {"generator": gen, "target": b["target_f"]}
+            # Encode P_vt once for all the draws below.
+            cond_kw = {"generator": gen,
+                       "condition": model.condition(b["p_vt_f"], b["state_f"], b["target_f"])}
             delta = model.sample(b["p_vt_f"], b["state_f"], **cond_kw)  # the deployed temperature
             base, goal = self._base_goal(model, b)
             for t in _TEMPERATURES:
