@@ -482,6 +482,31 @@ def test_success_after_two_corrections():
     assert out["refinement.probabilities"] == [0.2, 0.4, 0.8]
 
 
+def test_keep_best_returns_to_the_best_judged_grasp_after_K_corrections():
+    # y falls after the first correction: with final_grasp "best" the loop goes back to the grasp judged
+    # 0.4 (the first one) once its K = 2 corrections are spent, and lifts it without correcting again.
+    judge, corrector = RecordingJudge([0.4, 0.1, 0.2, 0.3]), ShiftCorrector(step=(0.004, 0.0, 0.0))
+    config = RefinementConfig(max_iterations=2, final_grasp="best")
+    seq, out, iterations, target_W = run_scripted_loop(judge, corrector, config=config, t_end=2.0)
+    codes = [c for _, c, _ in seq.consumed]
+    assert codes == [Decision.REGRASP, Decision.REGRASP, Decision.REGRASP, Decision.LIFT]
+    np.testing.assert_allclose(seq.consumed[2][2], target_W.to_vector(), atol=1e-9)  # back to grasp 0
+    assert [e["action"] for e in out["refinement.log"]] == ["regrasp", "regrasp", "return", "lift"]
+    assert "back to grasp 0" in out["refinement.log"][2]["reason"]
+    assert len(corrector.calls) == 2 and len(out["refinement.corrections"]) == 2
+    assert int(iterations[-1]) == 2 and seq.status.mode == Mode.DONE
+    # With the paper's rule ("last") the same run lifts the K-th correction.
+    seq, out, _, _ = run_scripted_loop(RecordingJudge([0.4, 0.1, 0.2, 0.3]), ShiftCorrector(),
+                                       config=RefinementConfig(max_iterations=2), t_end=2.0)
+    assert [c for _, c, _ in seq.consumed] == [Decision.REGRASP, Decision.REGRASP, Decision.LIFT]
+    # When the last grasp is the best one there is nothing to return to.
+    seq, out, _, _ = run_scripted_loop(RecordingJudge([0.1, 0.2, 0.3]), ShiftCorrector(),
+                                       config=RefinementConfig(max_iterations=2, final_grasp="best"), t_end=2.0)
+    assert [c for _, c, _ in seq.consumed] == [Decision.REGRASP, Decision.REGRASP, Decision.LIFT]
+    with pytest.raises(ValueError, match="final_grasp"):
+        RefinementConfig(final_grasp="first")
+
+
 def test_one_decision_per_entry_with_a_slower_sequencer():
     # The sequencer updates every 30 ms, the refinement every 10 ms: it sees each pre-lift entry for
     # several updates, and the decision must stay until the sequencer reads it, once.

@@ -9,6 +9,8 @@ method, so methods differ only in their decisions.
     heuristic                 HeuristicGraspProposerSystem     - (open loop)
     no-adaptation             LearnedGraspProposer             - (open loop; = ablation-no-adaptation)
     adadexgrasp               LearnedGraspProposer             classifier, adapter
+    adadexgrasp-keep-best     LearnedGraspProposer             classifier, adapter; after K corrections
+                                                               back to the best-judged grasp, then lift
     resample-cl               LearnedGraspProposer             classifier, ResampleCorrector
     intuitive-closed-loop     HeuristicGraspProposerSystem     ContactCountJudge, MoveCloserCorrector
     intuitive-closed-loop-learned  LearnedGraspProposer        ContactCountJudge, MoveCloserCorrector
@@ -188,9 +190,10 @@ def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
 
 
 # ---- builders ---------------------------------------------------------------------------------------
-def _refinement_config(ctx: MethodContext):
+def _refinement_config(ctx: MethodContext, final_grasp: str = "last"):
     from adadex_drake.systems.grasp_refinement import RefinementConfig
-    return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31))
+    return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31),
+                            final_grasp=final_grasp)
 
 
 def _heuristic_proposer(scenario):
@@ -212,12 +215,13 @@ def _build_no_adaptation(ctx, scenario, name):
     return MethodParts(_learned_proposer(ctx, _base_model(ctx, "cmap", name), _base_model(ctx, "pose", name)))
 
 
-def _refinement(scenario, ctx, judge, corrector):
+def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last"):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
-    return GraspRefinement(judge, corrector, _refinement_config(ctx), mapping_radius=scenario.tactile.mapping_radius)
+    return GraspRefinement(judge, corrector, _refinement_config(ctx, final_grasp),
+                           mapping_radius=scenario.tactile.mapping_radius)
 
 
-def _build_adadexgrasp(ctx, scenario, name, ablation=None):
+def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last"):
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -228,7 +232,7 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None):
             judge = DenseTactileJudge(classifier, sat)
         if adapter.config.get("dense_tactile"):
             corrector = DenseTactileCorrector(adapter, sat, seed=ctx.seed % (2**31))
-    return MethodParts(_learned_proposer(ctx, cmap, pose), _refinement(scenario, ctx, judge, corrector))
+    return MethodParts(_learned_proposer(ctx, cmap, pose), _refinement(scenario, ctx, judge, corrector, final_grasp))
 
 
 def _build_resample(ctx, scenario, name):
@@ -334,6 +338,10 @@ def _registry() -> dict[str, MethodSpec]:
         MethodSpec("adadexgrasp", "learned proposer + classifier-triggered adapter corrections (the paper's method)",
                    _build_adadexgrasp, models=("cmap", "pose", "classifier", "adapter"), closed_loop=True,
                    paper=(91, 82, 83), paper_name="Ours"),
+        MethodSpec("adadexgrasp-keep-best", "as adadexgrasp, but after K corrections without a predicted "
+                   "success it returns to the best-judged grasp before lifting (RefinementConfig.final_grasp "
+                   "best)", _with_name(_build_adadexgrasp, final_grasp="best"),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("resample-cl", "learned proposer; the classifier triggers a fresh grasp from the generator",
                    _build_resample, models=("cmap", "pose", "classifier"), closed_loop=True,
                    paper=(59, 52, 46), paper_name="UniDexGrasp-CL"),

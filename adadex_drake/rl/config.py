@@ -17,6 +17,7 @@ from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from adadex_drake.rl.behaviour_cloning import BehaviourCloningConfig
 from adadex_drake.yaml_config import load_typed_config
 
 
@@ -128,10 +129,12 @@ class PPOConfig:
 
 @dataclass
 class RLConfig:
-    """A training run: the environment, PPO and the run's bookkeeping."""
+    """A training run: the environment, PPO, the optional behaviour-cloning warm start and the run's
+    bookkeeping."""
 
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    bc: BehaviourCloningConfig = field(default_factory=BehaviourCloningConfig)
     checkpoint_every: int = 10_000  # environment steps between checkpoints
     final_eval_episodes: int = 20  # deterministic-policy episodes after training (0: none)
     stats_window: int = 50  # episodes in the rolling success rate and reward of the logs
@@ -139,6 +142,7 @@ class RLConfig:
     def validate(self):
         self.env.validate()
         self.ppo.validate()
+        self.bc.validate()
         if self.checkpoint_every < 1:
             raise ValueError("RLConfig.checkpoint_every must be >= 1")
         return self

@@ -231,6 +231,12 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
                     stats_window_size=cfg.stats_window, seed=seed, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": {"pi": list(p.net_arch), "vf": list(p.net_arch)},
                                    "log_std_init": p.log_std_init})
+        if cfg.bc.rounds > 0:
+            from adadex_drake.rl.behaviour_cloning import warm_start
+            log(f"behaviour-cloning warm start: {cfg.bc.rounds} DAgger rounds of {cfg.bc.episodes_per_round} "
+                "episodes from the scripted controller")
+            warm_start(model, venv, cfg.bc, cfg.env, out=out, seed=seed, gamma=p.gamma, log=log)
+            save_model_atomic(model, out / "checkpoints" / "ppo_0_steps.zip")
     model.set_logger(Logger(str(out / "logs"), [CSVOutputFormat(str(out / "logs" / f"progress-{done_steps}.csv"))]))
     wall0 = time.perf_counter()
     remaining = steps - model.num_timesteps
@@ -258,6 +264,8 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
                "train_success_rate_rolling": train_rate, "stats_window": cfg.stats_window,
                "final_eval": evaluation, "session_wall_time_s": time.perf_counter() - wall0,
                "total_time_elapsed_s": float(np.nanmax(logs["time_elapsed"])) if len(logs["steps"]) else None,
+               "behaviour_cloning": (json.loads((out / "bc" / "summary.json").read_text())
+                                     if (out / "bc" / "summary.json").exists() else None),
                "command": command, "versions": versions(), "curve": str(out / "curve.png"),
                "model": str(final)}
     write_json_atomic(summary_path, _json_safe(summary))

@@ -6,7 +6,10 @@ At every pre-lift moment of the `GraspSequencer` the refinement judges the grasp
     y_k > tau  or  k == K   ->  LIFT
     otherwise               ->  REGRASP at s_{k+1} = s_k (+) g_phi(P_vt^k, s_k),  k <- k + 1
 
-with tau = 0.5 and K = 5 corrections at most (the paper's supplementary). The judge and the corrector are
+with tau = 0.5 and K = 5 corrections at most (the paper's supplementary). With ``final_grasp: best`` the
+loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
+the commanded grasp of the highest y_i and lifts that (a correction that made the grasp worse in the
+classifier's eyes is undone; ``last``, the paper's rule, lifts whatever the K-th correction gave). The judge and the corrector are
 small protocols (`Judge`, `Corrector`) so the baselines reuse this loop: the default wraps the learned
 classifier (`ClassifierJudge`) and adapter (`AdapterCorrector`); a "resample on failure" baseline passes a
 corrector that draws a fresh grasp, the "intuitive closed loop" one that moves the hand closer when a pad
@@ -70,6 +73,9 @@ class Corrector(Protocol):
         ...
 
 
+FINAL_GRASPS = ("last", "best")
+
+
 @dataclass
 class RefinementConfig:
     """Closed-loop settings (paper supplementary: tau_succ = 0.5, K = 5)."""
@@ -80,6 +86,9 @@ class RefinementConfig:
     # "target": the adapter's Δs corrects the commanded grasp (what the models are trained on); "state":
     # it corrects the measured hand state.
     correction_target: str = "target"
+    # "last" (paper): after K corrections lift the grasp at hand; "best": return to the commanded grasp
+    # with the highest y_i first (one more re-grasp), when it is not the grasp at hand.
+    final_grasp: str = "last"
     seed: int = 0  # seed of the adapter's sampling (each correction's noise is derived from it and its inputs)
     latch_cloud: bool = True  # keep the object cloud read while the sequencer is IDLE (the cloud at rest)
 
@@ -94,6 +103,8 @@ class RefinementConfig:
             raise ValueError(f"RefinementConfig.max_iterations must be >= 0, got {self.max_iterations}")
         if not self.period > 0:
             raise ValueError(f"RefinementConfig.period must be > 0, got {self.period}")
+        if self.final_grasp not in FINAL_GRASPS:
+            raise ValueError(f"RefinementConfig.final_grasp must be one of {FINAL_GRASPS}, got {self.final_grasp!r}")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -108,6 +119,8 @@ class RefinementMemory:
     probabilities: list = field(default_factory=list)  # y_0, y_1, ...
     corrections: list = field(default_factory=list)  # (28,) Δs of the commanded grasp, in C, per re-grasp
     log: list = field(default_factory=list)  # one dict per judgement
+    grasps_W: list = field(default_factory=list)  # (29,) commanded grasp (world) of each judged grasp
+    returned: bool = False  # the final re-grasp back to the best-judged grasp was commanded
     cloud: tuple | None = None  # latched (xyz_W (N, 3), rgb (N, 3))
 
 
@@ -146,7 +159,7 @@ class GraspRefinement(VisuoTactileInputs):
       refinement.corrections: AbstractValue list of (28,) Δs per re-grasp: the change of the commanded
         grasp in C (``target_C.correction_to(new_target_C)``; what the adapter sampled, up to clamping).
       refinement.log: AbstractValue list of dicts, one per judgement: time, iteration k, y, action ("lift" |
-        "regrasp"), reason, and new_target_W / correction (re-grasps) or error (a failed judgement or
+        "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W / correction (re-grasps) or error (a failed judgement or
         correction, which lifts: the loop falls back to the open-loop grasp rather than stopping).
     """
 
@@ -260,9 +273,20 @@ class GraspRefinement(VisuoTactileInputs):
             return lift("cannot judge the grasp: lifting it as it is", f"judge: {e}")
         entry["y"] = y
         memory.probabilities.append(y)
+        if memory.returned:
+            return lift(f"back at the best-judged grasp (predicted success now {y:.3f})")
+        commanded_W = (status.target if status.target is not None else state_from_C(obs.state, obs.p_WC)).to_vector()
+        memory.grasps_W.append(commanded_W)
         if y > cfg.tau:
             return lift(f"predicted success {y:.3f} > tau {cfg.tau}")
         if k >= cfg.max_iterations:
+            best = int(np.argmax(memory.probabilities))
+            if cfg.final_grasp == "best" and memory.probabilities[best] > y:
+                memory.returned = True
+                entry.update(action="return", reason=f"predicted success {y:.3f} <= tau {cfg.tau} after K = "
+                             f"{cfg.max_iterations} corrections: back to grasp {best} "
+                             f"(y {memory.probabilities[best]:.3f})", new_target_W=memory.grasps_W[best].copy())
+                return _decision_vector(Decision.REGRASP, memory.grasps_W[best])
             return lift(f"predicted success {y:.3f} <= tau {cfg.tau} after K = {cfg.max_iterations} corrections")
         try:
             target_C = state_to_C(status.target if status.target is not None

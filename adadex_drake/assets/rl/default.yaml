@@ -21,7 +21,10 @@ env:
     push_weight: 0.5
     success_bonus: 50.0
 ppo:
-  learning_rate: 0.0003
+  # Fine-tuning the behaviour-cloned policy: a lower learning rate and exploration std than PPO from
+  # scratch (3e-4 and 0.37, the runs/ppo_seen_r2 settings, with bc.rounds: 0), so the first updates refine
+  # the grasp rather than overwrite it.
+  learning_rate: 0.0001
   n_steps: 256                 # per env per update (512 with 2 envs)
   batch_size: 128
   n_epochs: 10
@@ -29,8 +32,14 @@ ppo:
   gae_lambda: 0.95
   clip_range: 0.2
   target_kl: 0.05
-  log_std_init: -1.0
+  log_std_init: -2.0             # exploration std 0.135 in action units (2.7 mm, 0.02 rad per step)
   net_arch: [256, 256]
+bc:                            # behaviour-cloning warm start (DAgger) from rl/expert.py; rounds: 0 = off
+  rounds: 4
+  episodes_per_round: 60
+  expert_noise: 0.1
+  epochs: 30
+  value_epochs: 30
 checkpoint_every: 10000
 final_eval_episodes: 20
 stats_window: 50
