@@ -35,7 +35,7 @@ class BehaviourCloningConfig:
     rounds: int = 0
     episodes_per_round: int = 60
     expert_noise: float = 0.1  # std of the noise on the expert's executed actions in round 0 (action units)
-    epochs: int = 30  # actor epochs over all labels, after each round
+    epochs: int = 150  # actor epochs over all labels, after each round
     value_epochs: int = 30
     batch_size: int = 256
     learning_rate: float = 1e-3

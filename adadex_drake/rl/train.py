@@ -151,7 +151,24 @@ def plot_curve(out: Path) -> Path | None:
     if not len(d["steps"]):
         return None
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
-    ax[0].plot(d["steps"], d["success_rate"], color="tab:green")
+    ax[0].plot(d["steps"], d["success_rate"], color="tab:green", label="PPO (rolling)")
+    bc_path = Path(out) / "bc" / "summary.json"
+    if bc_path.exists():  # the warm start's rounds, drawn at step 0: expert, then each DAgger clone
+        rounds = json.loads(bc_path.read_text()).get("rounds", [])
+        for r in rounds:
+            ax[0].scatter([0], [r["success_rate"]], marker="o" if r["driver"] == "expert" else "x",
+                          color="tab:orange" if r["driver"] == "expert" else "tab:gray", zorder=3,
+                          label="scripted expert (noisy)" if r["driver"] == "expert" else None)
+        if len(rounds) > 1:
+            ax[0].scatter([], [], marker="x", color="tab:gray", label="DAgger clone, per round")
+    summary_path = Path(out) / "summary.json"
+    if summary_path.exists():  # the deterministic (mean-action) evaluation at the end of training
+        ev = json.loads(summary_path.read_text()).get("final_eval") or {}
+        if ev.get("episodes"):
+            ax[0].scatter([d["steps"][-1]], [ev["success_rate"]], marker="*", s=120, color="tab:red", zorder=3,
+                          label=f"mean action, {ev['episodes']} episodes")
+    if bc_path.exists() or summary_path.exists():
+        ax[0].legend(loc="upper right", fontsize=8)
     ax[0].set_ylim(-0.02, 1.02)
     ax[0].set_ylabel("success rate (rolling)")
     ax[1].plot(d["steps"], d["ep_rew_mean"], color="tab:blue")
@@ -269,6 +286,7 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
                "command": command, "versions": versions(), "curve": str(out / "curve.png"),
                "model": str(final)}
     write_json_atomic(summary_path, _json_safe(summary))
+    plot_curve(out)  # again, with the deterministic evaluation
     log(f"done: {json.dumps(_brief(summary))}")
     return summary
 

@@ -38,7 +38,7 @@ bc:                            # behaviour-cloning warm start (DAgger) from rl/e
   rounds: 4
   episodes_per_round: 60
   expert_noise: 0.1
-  epochs: 30
+  epochs: 150                  # actor epochs after each round (30 underfitted: MSE 0.042 vs 0.008)
   value_epochs: 30
 checkpoint_every: 10000
 final_eval_episodes: 20
