@@ -4,6 +4,7 @@
         [--epochs N] [--seed S] [--batch-size B] [--lr LR] [--workers 0] [--ablation NAME]
         [--max-train-samples K] [--device cpu|cuda] [--model-config tiny|JSON|FILE]
         [--adapter-target target|state] [--lambda-cls L] [--classifier PATH] [--source rl|synthesis|both]
+        [--init CHECKPOINT]  (fine-tune one model from a checkpoint)
 
 ``diffuser``, ``diffuser_evaluator`` and ``diffuser_evaluator_vt`` train the DexDiffuser baselines' models
 (`adadex_drake.training.diffuser_tasks`; not part of ``all``).
@@ -72,6 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--source", choices=("rl", "synthesis", "both"), default="both",
                    help="which records to train on: the PPO rollouts' (rl), the data engine's synthesis, heuristic "
                         "and perturbation records (synthesis), or both (default)")
+    p.add_argument("--init", help="fine-tune: start from this checkpoint (folder, prefix or file, e.g. "
+                                   "adadex_drake/assets/weights/classifier) instead of random weights")
     p.add_argument("--bn-batches", type=int, default=10, help="training batches used to re-estimate the batch "
                                                                "norm statistics after each epoch (0: keep the "
                                                                "running averages)")
@@ -102,13 +105,17 @@ def main(argv=None) -> int:
             models = tuple(m for m in models if applies_to(args.ablation, m))
         for m in models:
             config_class = DiffuserTrainConfig if m in DIFFUSER_MODELS else TrainConfig  # DexDiffuser baselines
+            if args.init and (config_class is not TrainConfig or args.model == "all"):
+                raise TrainingError("--init fine-tunes one of cmap, pose, classifier, adapter (not all, not the "
+                                    "DexDiffuser models)")
+            extra = {"init": args.init} if config_class is TrainConfig else {}
             cfg = config_class(model=m, data=args.data, out=args.out, epochs=args.epochs, seed=args.seed,
                                batch_size=args.batch_size, lr=args.lr, workers=args.workers, ablation=args.ablation,
                                max_train_samples=args.max_train_samples, device=args.device,
                                model_config=args.model_config, adapter_target=args.adapter_target,
                                lambda_cls=args.lambda_cls, classifier=args.classifier,
                                val_fraction=args.val_fraction, split_seed=args.split_seed,
-                               bn_batches=args.bn_batches, source=args.source, command=command)
+                               bn_batches=args.bn_batches, source=args.source, command=command, **extra)
             train(cfg)
     except (TrainingError, CheckpointError) as e:
         raise SystemExit(f"python -m adadex_drake.train: error: {e}") from None

@@ -268,3 +268,23 @@ def test_ray_gives_the_same_records_as_the_process_pool(tmp_path):
         if f == "wall_time":
             continue
         np.testing.assert_array_equal(results["pool"][f], results["ray"][f], err_msg=f)
+
+
+def test_learned_candidates_are_the_deployed_proposers_grasp(tmp_path):
+    """`learned_per_shard`: the shard's first attempt is the shipped learned proposer's grasp on the shard's
+    cloud (source "learned"), then perturbations around it or around any success."""
+    from adadex_drake.data.collector import run_tasks
+    from adadex_drake.data.schema import SOURCES
+    cfg = CollectConfig(attempts_per_shard=2, heuristic_per_shard=0, synthesis_per_shard=0, learned_per_shard=1)
+    store = AttemptStore(tmp_path / "learned.zarr", create=True)
+    tasks = plan_tasks(str(store.path), ["box_00"], 2, 0, _scenario(), cfg, provenance(0))
+    list(run_tasks(tasks, workers=1))
+    rows, meta = store.read_all(fields=["source", "target", "parent"])
+    assert list(rows["source"]) == [SOURCES["learned"], SOURCES["perturbation"]]
+    # The recorded target is the proposer's grasp, clamped to the joint limits like every command.
+    from adadex_drake.hand.state import HandState
+    g = HandState.from_vector(rows["target"][0])
+    assert np.all(np.isfinite(rows["target"][0])) and np.linalg.norm(g.p) < 0.3  # frame C: near the object
+    with pytest.raises(ValueError, match="learned"):
+        CollectConfig(attempts_per_shard=1, heuristic_per_shard=1, synthesis_per_shard=0,
+                      learned_per_shard=1).validate()

@@ -193,6 +193,31 @@ def test_bad_input_gives_clear_errors(run_all, store, tmp_path):
         main(["adapter", "--data", str(store), "--out", str(tmp_path / "r3"), *FAST])
 
 
+def test_init_fine_tunes_from_a_checkpoint_and_refuses_one_that_does_not_fit(run_all, store, tmp_path, capsys):
+    from adadex_drake.models.checkpoints import load_checkpoint
+    start = run_all / "classifier" / "best"
+    out = tmp_path / "ft"
+    # lr ~0: one epoch of "fine-tuning" keeps the initial weights, so the run started from the checkpoint.
+    assert main(["classifier", "--data", str(store), "--out", str(out), "--init", str(start), "--lr", "1e-12",
+                 "--bn-batches", "0", *FAST]) == 0
+    assert "initialised classifier from" in capsys.readouterr().out
+    a = load_checkpoint(start, expected_kind="classifier").state_dict()
+    b = load_checkpoint(out / "classifier" / "best", expected_kind="classifier").state_dict()
+    for k in a:
+        if a[k].dtype.is_floating_point and "running" not in k:
+            assert np.allclose(a[k].numpy(), b[k].numpy(), atol=1e-6), k
+    # A checkpoint of another architecture (the default preset, not tiny) is refused, naming --model-config.
+    from adadex_drake.models.classifier import GraspClassifier
+    from adadex_drake.training.tasks import MODEL_PRESETS
+    other = GraspClassifier(**{**MODEL_PRESETS["tiny"]["classifier"], "d_model": 16})
+    save_checkpoint(other, tmp_path / "other")
+    with pytest.raises(SystemExit, match="model-config"):
+        main(["classifier", "--data", str(store), "--out", str(tmp_path / "ft2"), "--init", str(tmp_path / "other"),
+              *FAST])
+    with pytest.raises(SystemExit, match="--init fine-tunes one"):
+        main(["all", "--data", str(store), "--out", str(tmp_path / "ft3"), "--init", str(start), *FAST])
+
+
 def test_metrics_on_hand_made_cases():
     target = torch.tensor([0, 0, 1, 1, 2, 2])
     pred = torch.tensor([0, 1, 1, 1, 0, 2])

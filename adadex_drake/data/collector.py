@@ -9,6 +9,9 @@ Candidates per shard, in order:
   1. the heuristic proposer's grasp (one; a reliable success on most objects),
   2. `synthesis_per_shard` grasps from the differentiable synthesizer (`adadex_drake.data.synthesis`),
      the lowest-energy ones among `synthesis_pool` optimised candidates that pass its quality filter,
+  2b. `learned_per_shard` grasps of the learned proposer (contact map + pose generator from
+     `learned_weights`, the shipped ones by default): the closed loop's own first grasp, so the classifier
+     and the adapter can be trained on the grasps they judge and correct at run time (on-policy data);
   3. perturbations of the shard's successful grasps until `attempts_per_shard` (informative failures:
      states near successes, the adaptation model's training signal). If nothing succeeded yet, the
      perturbations are drawn around the base candidates.
@@ -61,6 +64,8 @@ class CollectConfig:
     heuristic_per_shard: int = 1
     synthesis_per_shard: int = 12
     synthesis_pool: int = 24  # candidates optimised per shard; the best pass the filter and are run
+    learned_per_shard: int = 0  # grasps of the learned proposer (1 with a deterministic pose generator)
+    learned_weights: str = ""  # folder of the cmap and pose models ("" = the shipped weights)
     max_penetration: float = 0.005  # m, synthesized candidates deeper in the object are not run
     max_contact_distance: float = 0.012  # m, mean pad-to-surface distance of the chosen pads
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
@@ -70,8 +75,10 @@ class CollectConfig:
     def validate(self):
         if self.attempts_per_shard < 1:
             raise ValueError("CollectConfig.attempts_per_shard must be >= 1")
-        if self.heuristic_per_shard + self.synthesis_per_shard > self.attempts_per_shard:
-            raise ValueError("CollectConfig: heuristic + synthesis candidates exceed attempts_per_shard")
+        if self.heuristic_per_shard + self.synthesis_per_shard + self.learned_per_shard > self.attempts_per_shard:
+            raise ValueError("CollectConfig: heuristic + synthesis + learned candidates exceed attempts_per_shard")
+        if self.learned_per_shard < 0:
+            raise ValueError("CollectConfig.learned_per_shard must be >= 0")
 
 
 def load_collect_config(filename=None, data=None) -> CollectConfig:
@@ -208,6 +215,9 @@ def run_shard(task: ShardTask) -> ShardSummary:
         for g in states_to_world(synth.states[order], obs.X_WO):
             base_targets.append(g)
             attempt(g, SOURCES["synthesis"])
+    for g in _learned_grasps(cfg, obs, seed=int(rng.integers(2**31))):
+        base_targets.append(g)
+        attempt(g, SOURCES["learned"])
     # Perturbations around successes (round robin), or around the base candidates if none succeeded.
     guard = 0
     while len(records) < cfg.attempts_per_shard and guard < 3 * cfg.attempts_per_shard:
@@ -236,6 +246,30 @@ def run_shard(task: ShardTask) -> ShardSummary:
     store.write_shard(name, rows, attrs)
     return ShardSummary(name, len(records), int(rows["success"].sum()), len(unreachable),
                         time.perf_counter() - wall0)
+
+
+_PROPOSERS: dict[str, object] = {}
+
+
+def _learned_grasps(cfg: CollectConfig, obs, *, seed: int) -> list[HandState]:
+    """The learned proposer's grasps (world frame) for the shard's cloud: the deployed `LearnedGraspProposer`
+    system evaluated on a fixed point-cloud input. Its models are loaded once per process."""
+    if cfg.learned_per_shard <= 0:
+        return []
+    from adadex_drake.models.pretrained import load_models
+    from adadex_drake.systems.grasp_pose_generator import LearnedGraspProposer
+    from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud
+    key = cfg.learned_weights or "<shipped>"
+    if key not in _PROPOSERS:
+        m = load_models(cfg.learned_weights or None, names=("cmap", "pose"))
+        _PROPOSERS[key] = m
+    m = _PROPOSERS[key]
+    n = cfg.learned_per_shard if getattr(m.pose, "latent_dim", 0) else 1
+    proposer = LearnedGraspProposer(m.contact_map, m.pose, num_candidates=n, seed=seed)
+    ctx = proposer.CreateDefaultContext()
+    proposer.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(obs.xyz_W, obs.rgb))
+    candidates = np.asarray(proposer.GetOutputPort("grasp_candidates").Eval(ctx), dtype=np.float64)
+    return [HandState.from_vector(c) for c in candidates[:cfg.learned_per_shard] if np.all(np.isfinite(c))]
 
 
 # ---- many shards ------------------------------------------------------------------------------------

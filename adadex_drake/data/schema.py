@@ -24,7 +24,9 @@ NUM_OBJECT_POINTS = 1024  # N, the station's PointCloudConfig.num_points
 NUM_HAND_POINTS = 512  # M, systems.hand_point_cloud.DEFAULT_NUM_POINTS
 
 # Candidate sources (`source` field).
-SOURCES = {"synthesis": 0, "heuristic": 1, "perturbation": 2, "rl": 3}
+# "learned": the shipped (or a given) contact-map + pose generator's grasp, i.e. the closed loop's own
+# first grasp: on-policy data for the classifier and the adapter.
+SOURCES = {"synthesis": 0, "heuristic": 1, "perturbation": 2, "rl": 3, "learned": 4}
 SOURCE_NAMES = {v: k for k, v in SOURCES.items()}
 
 # name -> (per-attempt shape, dtype, description)

@@ -345,6 +345,19 @@ class _RunLock:
         return False
 
 
+def _initialise_from(model, cfg: TrainConfig, log) -> None:
+    """Loads the weights (and input statistics) of the checkpoint `cfg.init` into `model` (fine-tuning)."""
+    from adadex_drake.models.checkpoints import load_checkpoint
+    from adadex_drake.models.pretrained import KINDS
+    source = load_checkpoint(cfg.init, expected_kind=KINDS.get(cfg.model, cfg.model))
+    try:
+        model.load_state_dict(source.state_dict(), strict=True)
+    except RuntimeError as e:
+        raise RunMismatchError(f"--init {cfg.init}: its weights do not fit the {cfg.model} model built here "
+                               f"(use the --model-config it was trained with): {str(e).splitlines()[0]}") from None
+    log(f"initialised {cfg.model} from {cfg.init}")
+
+
 def _train_locked(task: Task, cfg: TrainConfig, run_dir: Path, log) -> dict:
     device = torch.device(cfg.device)
     state_path = run_dir / "train_state.pt"
@@ -370,6 +383,8 @@ def _train_locked(task: Task, cfg: TrainConfig, run_dir: Path, log) -> dict:
         raise DataError(f"{cfg.data}: the train split has {len(train_ds)} {cfg.model} sample(s); need at least 2")
     model = task.build_model(train_ds)
     task.set_statistics(model, train_ds)
+    if cfg.init and state is None:
+        _initialise_from(model, cfg, log)
     baselines = task.baselines(model, train_ds, val_ds)
     model.to(device)
     task.setup(model, device)

@@ -174,6 +174,9 @@ class TrainConfig:
     val_fraction: float = 0.2
     split_seed: int = 0
     bn_batches: int = 10
+    # Fine-tuning: start from this checkpoint's weights (folder, prefix or file) instead of a random
+    # initialisation; the model config must match it. E.g. the shipped classifier on new (on-policy) data.
+    init: str | None = None
     command: str = ""
 
     def __post_init__(self):
@@ -299,6 +302,7 @@ class Task:
         return {"model": c.model, "ablation": c.ablation, "seed": c.seed, "batch_size": c.batch_size,
                 "lr": c.lr, "max_train_samples": c.max_train_samples, "val_fraction": c.val_fraction,
                 "split_seed": c.split_seed, "bn_batches": c.bn_batches, "data": str(Path(c.data).resolve()),
+                **({"init": str(Path(c.init).resolve())} if c.init else {}),
                 # only when filtered, so runs made before --source existed (all records) still resume
                 **({"source": c.source} if c.source != "both" else {})}
 
