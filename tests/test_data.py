@@ -288,3 +288,16 @@ def test_learned_candidates_are_the_deployed_proposers_grasp(tmp_path):
     with pytest.raises(ValueError, match="learned"):
         CollectConfig(attempts_per_shard=1, heuristic_per_shard=1, synthesis_per_shard=0,
                       learned_per_shard=1).validate()
+
+
+def test_worker_pools_are_replaced_in_chunks_without_hanging(tmp_path, monkeypatch):
+    """Workers are recycled by running the shards in chunks of workers x SHARDS_PER_WORKER, a fresh pool per
+    chunk (with `max_tasks_per_child`, Python 3.11's pool hangs once every worker reached its limit,
+    CPython gh-115634). Here 3 shards, 2 workers, 1 shard per worker: two pools, every shard done."""
+    import adadex_drake.data.collector as collector
+    monkeypatch.setattr(collector, "SHARDS_PER_WORKER", 1)
+    cfg = CollectConfig(attempts_per_shard=1, heuristic_per_shard=1, synthesis_per_shard=0)
+    store = AttemptStore(tmp_path / "chunks.zarr", create=True)
+    tasks = plan_tasks(str(store.path), ["box_00", "cylinder_00", "box_01"], 1, 0, _scenario(), cfg, provenance(0))
+    done = list(run_tasks(tasks, workers=2))
+    assert sorted(s.name for s in done) == sorted(store.shard_names()) and len(done) == 3

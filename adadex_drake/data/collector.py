@@ -304,17 +304,22 @@ def run_tasks(tasks: list[ShardTask], *, workers: int = 1, ray_address: str | No
     # spawn, not fork: Drake, VTK and torch hold threads and GL state that do not survive a fork.
     # Each shard's station leaves ~30 MB behind in the process (measured: RSS 743 -> 893 MB over 6 shards;
     # not freed by gc, likely render-engine state), so workers are replaced every SHARDS_PER_WORKER
-    # shards: memory stays bounded for ~5 s of start-up per 20 shards.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                             max_tasks_per_child=SHARDS_PER_WORKER) as pool:
-        futures = [pool.submit(run_shard, t) for t in tasks]
-        try:
-            for f in as_completed(futures):
-                yield f.result()
-        except KeyboardInterrupt:
-            for f in futures:
-                f.cancel()
-            raise
+    # shards: memory stays bounded for ~5 s of start-up per 20 shards. They are replaced by running the
+    # tasks in chunks, a fresh pool per chunk, not with `max_tasks_per_child`: with it, Python 3.11's
+    # ProcessPoolExecutor hangs for good once every worker has reached its limit (CPython gh-115634,
+    # 3.11 up to its fix in 2025-26; seen here twice, at exactly 2 x 20 shards with 2 workers).
+    chunk = workers * SHARDS_PER_WORKER
+    for start in range(0, len(tasks), chunk):
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            futures = [pool.submit(run_shard, t) for t in tasks[start:start + chunk]]
+            try:
+                for f in as_completed(futures):
+                    yield f.result()
+            except KeyboardInterrupt:
+                for f in futures:
+                    f.cancel()
+                raise
 
 
 def _run_on_ray(tasks: list[ShardTask], address: str):
