@@ -57,7 +57,8 @@ def collection_sequencer() -> SequencerConfig:
 
 @dataclass
 class CollectConfig:
-    """What one shard does. Loaded from YAML with yaml_load_typed (see assets/collect/default.yaml)."""
+    """What one shard does. Loaded from YAML with yaml_load_typed (the defaults below; assets/collect/on_policy.yaml
+    is the on-policy variant)."""
 
     # 25 attempts per placement amortise the station build and the camera render (~1.5 s per shard).
     attempts_per_shard: int = 25
