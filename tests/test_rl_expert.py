@@ -18,8 +18,8 @@ pytest.importorskip("stable_baselines3")
 
 from adadex_drake.rl.config import EnvConfig, load_rl_config  # noqa: E402
 from adadex_drake.rl.env import GraspEnv  # noqa: E402
-from adadex_drake.rl.expert import ExpertConfig, ScriptedGraspExpert, _offsets  # noqa: E402
-from adadex_drake.rl.observation import obs_dim  # noqa: E402
+from adadex_drake.rl.expert import ExpertConfig, ScriptedGraspExpert  # noqa: E402
+from adadex_drake.rl.observation import obs_dim, obs_slices  # noqa: E402
 from adadex_drake.rl.train import latest_checkpoint, train  # noqa: E402
 
 torch.set_num_threads(1)
@@ -45,7 +45,7 @@ def test_expert_lifts_the_box_through_the_action_interface():
 
 def _obs(**blocks) -> np.ndarray:
     o = np.zeros(obs_dim(), dtype=np.float32)
-    s = _offsets(32)
+    s = obs_slices(32)
     for name, value in blocks.items():
         o[s[name]] = value
     return o

@@ -249,7 +249,7 @@ def run_shard(task: ShardTask) -> ShardSummary:
                         time.perf_counter() - wall0)
 
 
-_PROPOSERS: dict[str, object] = {}
+_LEARNED_MODELS: dict[str, object] = {}  # weights folder -> GraspModels (cmap, pose), per process
 
 
 def _learned_grasps(cfg: CollectConfig, obs, *, seed: int) -> list[HandState]:
@@ -261,10 +261,9 @@ def _learned_grasps(cfg: CollectConfig, obs, *, seed: int) -> list[HandState]:
     from adadex_drake.systems.grasp_pose_generator import LearnedGraspProposer
     from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud
     key = cfg.learned_weights or "<shipped>"
-    if key not in _PROPOSERS:
-        m = load_models(cfg.learned_weights or None, names=("cmap", "pose"))
-        _PROPOSERS[key] = m
-    m = _PROPOSERS[key]
+    if key not in _LEARNED_MODELS:
+        _LEARNED_MODELS[key] = load_models(cfg.learned_weights or None, names=("cmap", "pose"))
+    m = _LEARNED_MODELS[key]
     n = cfg.learned_per_shard if getattr(m.pose, "latent_dim", 0) else 1
     proposer = LearnedGraspProposer(m.contact_map, m.pose, num_candidates=n, seed=seed)
     ctx = proposer.CreateDefaultContext()

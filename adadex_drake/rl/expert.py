@@ -12,22 +12,20 @@ the 196-float observation of `adadex_drake.rl.observation`, so a network can imi
             (1 = 0.2 m/s, the sequencer's lift), the rest held.
 
 The phase is read from the observation alone (no memory): the command's joints at the closing target
-means lift; the command's palm at the target means close; anything else, approach. The command is the
-policy's own integrated action (no dynamics), so the tolerances are met exactly.
+means lift (kept, with a looser joint tolerance, once the command has risen above the target); the
+command's palm at the target with the joints between the target and the closing target means close;
+anything else, approach. The tolerances are loose enough for exploration noise on the actions, and every
+phase keeps correcting the other components.
 
-Inputs are in the observation's scaled units (see `obs_layout`); `expert_action` undoes the scales of the
-`target_minus_command` (0.05 m, 0.3 rad, 0.3 rad) and `squeeze_j` (0.3 rad) blocks.
+Inputs are in the observation's scaled units (`adadex_drake.rl.observation`); the expert undoes the
+scales of the `target_minus_command` and `squeeze_j` blocks.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from adadex_drake.rl.observation import ACTION_DIM, obs_layout
-
-# Scales of the observation blocks the expert reads (see build_observation).
-_TMC_SCALES = (0.05, 0.3, 0.3)  # target_minus_command: m, rad, rad
-_SQUEEZE_SCALE = 0.3  # rad
+from adadex_drake.rl.observation import ACTION_DIM, SQUEEZE_SCALE, TARGET_MINUS_COMMAND_SCALES, obs_slices
 
 
 @dataclass
@@ -56,14 +54,6 @@ class ExpertConfig:
         return self
 
 
-def _offsets(bps_points: int) -> dict[str, slice]:
-    out, i = {}, 0
-    for name, n in obs_layout(bps_points):
-        out[name] = slice(i, i + n)
-        i += n
-    return out
-
-
 class ScriptedGraspExpert:
     """expert(obs) -> action: the approach-close-lift feedback law on observations of `GraspEnv`.
 
@@ -79,7 +69,7 @@ class ScriptedGraspExpert:
         self.step = np.asarray(step_scales, dtype=np.float64)
         if self.step.shape != (3,) or np.any(self.step <= 0):
             raise ValueError(f"step_scales must be 3 positive step sizes, got {step_scales}")
-        self._s = _offsets(bps_points)
+        self._s = obs_slices(bps_points)
         self._dim = self._s["phase"].stop
 
     @classmethod
@@ -102,8 +92,9 @@ class ScriptedGraspExpert:
     def _decide(self, o: np.ndarray) -> tuple[int, np.ndarray]:
         cfg, step = self.config, self.step
         tmc = o[self._s["target_minus_command"]]
-        dp, dw, dj = tmc[:3] * _TMC_SCALES[0], tmc[3:6] * _TMC_SCALES[1], tmc[6:] * _TMC_SCALES[2]
-        to_closed = dj + o[self._s["squeeze_j"]] * _SQUEEZE_SCALE  # closing target minus command joints
+        sp, sw, sj = TARGET_MINUS_COMMAND_SCALES
+        dp, dw, dj = tmc[:3] * sp, tmc[3:6] * sw, tmc[6:] * sj
+        to_closed = dj + o[self._s["squeeze_j"]] * SQUEEZE_SCALE  # closing target minus command joints
         a = np.zeros(ACTION_DIM)
         joint_error = float(np.max(np.abs(to_closed)))
         # Lift: joints at the closing target; once the command has risen above the target, a looser

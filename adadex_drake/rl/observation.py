@@ -51,6 +51,19 @@ def obs_layout(bps_points: int = 32) -> list[tuple[str, int]]:
 
 OBS_LAYOUT = obs_layout()
 
+# Scales of the goal blocks: target_minus_command (m, rad, rad) and squeeze_j (rad).
+TARGET_MINUS_COMMAND_SCALES = (0.05, 0.3, 0.3)
+SQUEEZE_SCALE = 0.3
+
+
+def obs_slices(bps_points: int = 32) -> dict[str, slice]:
+    """Block name -> its slice of the observation vector."""
+    out, i = {}, 0
+    for name, n in obs_layout(bps_points):
+        out[name] = slice(i, i + n)
+        i += n
+    return out
+
 
 def obs_dim(bps_points: int = 32) -> int:
     return sum(n for _, n in obs_layout(bps_points))
@@ -107,8 +120,8 @@ def build_observation(*, hand_C: HandState, v_WP: np.ndarray, command_C: HandSta
         hand_C.p / 0.1, _R6(hand_C), hand_C.j, np.asarray(v_WP) / 0.5,
         state_difference(hand_C, command_C, step_scales),
         target_C.p / 0.1, _R6(target_C), target_C.j,
-        state_difference(command_C, target_C, (0.05, 0.3, 0.3)),
-        (np.asarray(closed_j) - target_C.j) / 0.3,
+        state_difference(command_C, target_C, TARGET_MINUS_COMMAND_SCALES),
+        (np.asarray(closed_j) - target_C.j) / SQUEEZE_SCALE,
         np.asarray(intensity, dtype=float), np.asarray(in_contact, dtype=float),
         object_block, [palm_rise / 0.2], [phase],
     ]

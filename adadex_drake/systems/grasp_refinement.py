@@ -275,8 +275,8 @@ class GraspRefinement(VisuoTactileInputs):
         memory.probabilities.append(y)
         if memory.returned:
             return lift(f"back at the best-judged grasp (predicted success now {y:.3f})")
-        commanded_W = (status.target if status.target is not None else state_from_C(obs.state, obs.p_WC)).to_vector()
-        memory.grasps_W.append(commanded_W)
+        commanded_W = status.target if status.target is not None else state_from_C(obs.state, obs.p_WC)
+        memory.grasps_W.append(commanded_W.to_vector())
         if y > cfg.tau:
             return lift(f"predicted success {y:.3f} > tau {cfg.tau}")
         if k >= cfg.max_iterations:
@@ -289,8 +289,7 @@ class GraspRefinement(VisuoTactileInputs):
                 return _decision_vector(Decision.REGRASP, memory.grasps_W[best])
             return lift(f"predicted success {y:.3f} <= tau {cfg.tau} after K = {cfg.max_iterations} corrections")
         try:
-            target_C = state_to_C(status.target if status.target is not None
-                                  else state_from_C(obs.state, obs.p_WC), obs.p_WC)
+            target_C = state_to_C(commanded_W, obs.p_WC)
             new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C))
             new_W = state_from_C(new_C, obs.p_WC).to_vector()
             delta = target_C.correction_to(new_C)
