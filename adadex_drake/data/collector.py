@@ -24,9 +24,7 @@ import subprocess
 import sys
 import time
 import zlib
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
@@ -39,6 +37,7 @@ from adadex_drake.data.synthesis import GraspSynthesizer, SynthesisConfig
 from adadex_drake.hand.state import HandState
 from adadex_drake.objects.registry import get_object
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+from adadex_drake.process_pool import run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import SequencerConfig
@@ -296,30 +295,15 @@ def run_tasks(tasks: list[ShardTask], *, workers: int = 1, ray_address: str | No
     if ray_address:
         yield from _run_on_ray(tasks, ray_address)
         return
-    if workers <= 1:
+    if workers <= 1 and len(tasks) <= SHARDS_PER_WORKER:  # a short run: in this process
         _worker_init()
         for t in tasks:
             yield run_shard(t)
         return
-    # spawn, not fork: Drake, VTK and torch hold threads and GL state that do not survive a fork.
-    # Each shard's station leaves ~30 MB behind in the process (measured: RSS 743 -> 893 MB over 6 shards;
-    # not freed by gc, likely render-engine state), so workers are replaced every SHARDS_PER_WORKER
-    # shards: memory stays bounded for ~5 s of start-up per 20 shards. They are replaced by running the
-    # tasks in chunks, a fresh pool per chunk, not with `max_tasks_per_child`: with it, Python 3.11's
-    # ProcessPoolExecutor hangs for good once every worker has reached its limit (CPython gh-115634,
-    # 3.11 up to its fix in 2025-26; seen here twice, at exactly 2 x 20 shards with 2 workers).
-    chunk = workers * SHARDS_PER_WORKER
-    for start in range(0, len(tasks), chunk):
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                 initializer=_worker_init) as pool:
-            futures = [pool.submit(run_shard, t) for t in tasks[start:start + chunk]]
-            try:
-                for f in as_completed(futures):
-                    yield f.result()
-            except KeyboardInterrupt:
-                for f in futures:
-                    f.cancel()
-                raise
+    # Workers are replaced every SHARDS_PER_WORKER shards: each shard's station leaves ~30 MB behind
+    # (`adadex_drake.process_pool`, which also says why chunks and not `max_tasks_per_child`).
+    yield from run_in_worker_processes(run_shard, tasks, workers=max(1, workers), tasks_per_worker=SHARDS_PER_WORKER,
+                                       initializer=_worker_init)
 
 
 def _run_on_ray(tasks: list[ShardTask], address: str):

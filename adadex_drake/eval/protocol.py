@@ -28,15 +28,14 @@ import sys
 import time
 import traceback
 import zlib
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from adadex_drake.eval.methods import MethodContext
 from adadex_drake.atomic_io import write_text_atomic
+from adadex_drake.process_pool import run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 
 __all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "json_safe", "plan_trials",
@@ -289,47 +288,35 @@ class TrialLog:
 
 
 # ---- running many trials ----------------------------------------------------------------------------
-def _worker_init(ignore_sigint: bool = False):
+#: Trials a worker process runs before it is replaced: each trial's station leaves ~30 MB behind
+#: (`adadex_drake.process_pool`), so 50 trials bound a worker to ~2.5 GB.
+TRIALS_PER_WORKER = 50
+
+
+def _worker_init():
     # One torch thread per worker: the workers are the parallelism; more threads would oversubscribe.
-    # Pool workers ignore Ctrl-C: the main process handles it and stops them (`run_trials`).
-    if ignore_sigint:
-        import signal
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
     import torch
     torch.set_num_threads(1)
 
 
-def run_trials(tasks: list[TrialTask], *, workers: int = 1, ray_address: str | None = None):
-    """Runs the tasks, yielding records as trials finish (in any order)."""
+def run_trials(tasks: list[TrialTask], *, workers: int = 1, ray_address: str | None = None,
+               trials_per_worker: int = TRIALS_PER_WORKER):
+    """Runs the tasks, yielding records as trials finish (in any order).
+
+    In this process when `workers` <= 1 and the tasks fit one worker's share (a short run, a test);
+    otherwise in spawned worker processes replaced every `trials_per_worker` trials."""
     if not tasks:
         return
     if ray_address:
-        yield from _run_on_ray(tasks, ray_address, workers)
+        yield from _run_on_ray(tasks, ray_address, workers, trials_per_worker)
         return
-    if workers <= 1:
+    if workers <= 1 and len(tasks) <= trials_per_worker:
         _worker_init()
         for t in tasks:
             yield run_trial(t)
         return
-    # spawn, not fork: Drake, VTK and torch hold threads and GL state that do not survive a fork.
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                               initargs=(True,))
-    try:
-        futures = [pool.submit(run_trial, t) for t in tasks]
-        for f in as_completed(futures):
-            yield f.result()
-    except BaseException:  # KeyboardInterrupt, or the consumer closing the generator
-        # The workers ignore SIGINT and would finish their trial first: stop the processes this pool
-        # started (their trials are not in the log, so a rerun redoes them).
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        for p in procs:
-            p.join(timeout=10)
-        raise
-    pool.shutdown(wait=True)
+    yield from run_in_worker_processes(run_trial, tasks, workers=max(1, workers),
+                                       tasks_per_worker=trials_per_worker, initializer=_worker_init)
 
 
 def _ray_trial(task: TrialTask) -> dict:
@@ -337,10 +324,10 @@ def _ray_trial(task: TrialTask) -> dict:
     return run_trial(task)
 
 
-def _run_on_ray(tasks: list[TrialTask], address: str, workers: int):
+def _run_on_ray(tasks: list[TrialTask], address: str, workers: int, trials_per_worker: int):
     """The same `run_trial` as Ray tasks on a cluster (`address`) or a local one ("local": bound to
-    127.0.0.1, no dashboard, `workers` CPUs)."""
-    yield from run_on_ray(_ray_trial, tasks, address, local_cpus=workers)
+    127.0.0.1, no dashboard, `workers` CPUs); Ray replaces a worker after `trials_per_worker` trials."""
+    yield from run_on_ray(_ray_trial, tasks, address, local_cpus=workers, max_calls=trials_per_worker)
 
 
 # ---- the run's configuration ------------------------------------------------------------------------
