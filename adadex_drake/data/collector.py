@@ -302,8 +302,8 @@ def run_tasks(tasks: list[ShardTask], *, workers: int = 1, ray_address: str | No
         return
     # Workers are replaced every SHARDS_PER_WORKER shards: each shard's station leaves ~30 MB behind
     # (`adadex_drake.process_pool`, which also says why chunks and not `max_tasks_per_child`).
-    yield from run_in_worker_processes(run_shard, tasks, workers=max(1, workers), tasks_per_worker=SHARDS_PER_WORKER,
-                                       initializer=_worker_init)
+    yield from run_in_worker_processes(run_shard, tasks, workers=max(1, workers),
+                                       tasks_per_worker=SHARDS_PER_WORKER, initializer=_worker_init)
 
 
 def _run_on_ray(tasks: list[ShardTask], address: str):
