@@ -21,6 +21,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 
 
+def one_torch_thread():
+    """A worker's initializer: one torch thread, since the workers are the parallelism (more threads
+    would oversubscribe the cores)."""
+    import torch
+    torch.set_num_threads(1)
+
+
 def _ignore_sigint_then(initializer, initargs):
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -37,7 +37,7 @@ from adadex_drake.data.synthesis import GraspSynthesizer, SynthesisConfig
 from adadex_drake.hand.state import HandState
 from adadex_drake.objects.registry import get_object
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
-from adadex_drake.process_pool import run_in_worker_processes
+from adadex_drake.process_pool import one_torch_thread as _worker_init, run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import SequencerConfig
@@ -282,12 +282,6 @@ def plan_tasks(store_path: str, objects: list[str], attempts_per_object: int, se
 
 
 SHARDS_PER_WORKER = 20
-
-
-def _worker_init():
-    # One thread per worker: the workers are the parallelism; BLAS/torch threads would oversubscribe.
-    import torch
-    torch.set_num_threads(1)
 
 
 def run_tasks(tasks: list[ShardTask], *, workers: int = 1, ray_address: str | None = None, progress=None):

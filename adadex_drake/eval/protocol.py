@@ -35,7 +35,7 @@ import numpy as np
 
 from adadex_drake.eval.methods import MethodContext
 from adadex_drake.atomic_io import write_text_atomic
-from adadex_drake.process_pool import run_in_worker_processes
+from adadex_drake.process_pool import one_torch_thread as _worker_init, run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 
 __all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "json_safe", "plan_trials",
@@ -291,12 +291,6 @@ class TrialLog:
 #: Trials a worker process runs before it is replaced: each trial's station leaves ~30 MB behind
 #: (`adadex_drake.process_pool`), so 50 trials bound a worker to ~2.5 GB.
 TRIALS_PER_WORKER = 50
-
-
-def _worker_init():
-    # One torch thread per worker: the workers are the parallelism; more threads would oversubscribe.
-    import torch
-    torch.set_num_threads(1)
 
 
 def run_trials(tasks: list[TrialTask], *, workers: int = 1, ray_address: str | None = None,
