@@ -267,3 +267,20 @@ def test_batchnorm_statistics_are_reestimated_with_the_current_weights():
         eval_out = mlp.eval()(x)
     torch.testing.assert_close(eval_out, train_out, atol=2e-3, rtol=2e-3)
     assert mlp.norms[0].momentum == 0.1  # restored
+
+
+def test_pose_cmap_source_scores_the_pose_generator_as_its_validation_does(run_all, store, tmp_path, capsys):
+    """The measured-map row reproduces the training CLI's val_pose_cost and the mean-pose row its reference;
+    the predicted and empty maps are scored on the same validation successes."""
+    from adadex_drake.training import pose_cmap_source
+    out = tmp_path / "sources.json"
+    assert pose_cmap_source.main(["--data", str(store), "--weights", str(run_all), "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["metrics"]
+    assert set(res) == {"measured", "predicted", "none", "mean pose"}
+    val = _csv(run_all / "pose" / "metrics.csv")[0]
+    assert res["measured"]["pose_cost"] == pytest.approx(float(val["val_pose_cost"]), rel=1e-4)
+    baselines = json.loads((run_all / "pose" / "summary.json").read_text())["baselines"]
+    assert res["mean pose"]["pose_cost"] == pytest.approx(baselines["baseline_mean_pose_cost"], rel=1e-4)
+    assert 0.0 <= res["predicted"]["point_contact_agreement"] <= 1.0
+    assert "measured" in capsys.readouterr().out
+    assert pose_cmap_source.main(["--data", str(tmp_path / "missing.zarr"), "--weights", str(run_all)]) == 2
