@@ -276,7 +276,8 @@ def test_pose_cmap_source_scores_the_pose_generator_as_its_validation_does(run_a
     out = tmp_path / "sources.json"
     assert pose_cmap_source.main(["--data", str(store), "--weights", str(run_all), "--json", str(out)]) == 0
     res = json.loads(out.read_text())["metrics"]
-    assert set(res) == {"measured", "predicted", "none", "mean pose"}
+    assert set(res) == {"measured", "predicted", "predicted, density-matched", "measured, other sample", "none",
+                        "mean pose"}
     val = _csv(run_all / "pose" / "metrics.csv")[0]
     assert res["measured"]["pose_cost"] == pytest.approx(float(val["val_pose_cost"]), rel=1e-4)
     baselines = json.loads((run_all / "pose" / "summary.json").read_text())["baselines"]
