@@ -4,6 +4,7 @@
         --trials-per-object 10 --workers 2 --weights runs/NAME --out results/NAME
     python -m adadex_drake.evaluate --objects ~/meshes/ --scale 0.001 --method adadexgrasp --out results/mine
     python -m adadex_drake.evaluate report results/NAME        # rebuild the report from trials.jsonl
+    python -m adadex_drake.evaluate merge results/ALL results/A results/B   # one report from several runs
     python -m adadex_drake.evaluate --list-methods
 
 A trial is (method, split, object, trial index); its seed comes from (--seed, object, trial index) only,
@@ -83,6 +84,23 @@ def _report(argv) -> int:
     _print_table(Path(args.out))
     print("wrote " + ", ".join(str(f) for f in files))
     return 0
+
+
+def _merge(argv) -> int:
+    p = argparse.ArgumentParser(prog="python -m adadex_drake.evaluate merge",
+                                description="merge evaluation folders with the same settings into one report")
+    p.add_argument("out", help="a new output folder")
+    p.add_argument("sources", nargs="+", help="evaluation folders (config.json + trials.jsonl)")
+    args = p.parse_args(argv)
+    from adadex_drake.eval.merge import MergeError, merge_evaluations
+    try:
+        cfg = merge_evaluations(args.out, args.sources)
+    except MergeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"merged {sum(s['trials'] for s in cfg['merged_from'])} trial records from {len(args.sources)} "
+          f"folder(s) into {args.out} ({len(cfg['methods'])} methods)")
+    return _report([args.out])
 
 
 def _print_table(out: Path) -> None:
@@ -220,6 +238,8 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "report":
         return _report(argv[1:])
+    if argv and argv[0] == "merge":
+        return _merge(argv[1:])
     return _run(argv)
 
 

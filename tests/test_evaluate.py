@@ -320,6 +320,43 @@ def test_cli_resumes_after_a_truncated_line_without_rerunning_finished_trials(he
     assert proc.returncode == 2 and "seed" in proc.stderr
 
 
+def test_merge_combines_runs_into_one_report_and_refuses_incomparable_ones(heuristic_run, tmp_path, capsys):
+    """Two runs of the same settings (trial 0 in one, trials 0 and 1 in the other) merge into one report
+    with each trial once; a source with another seed, or with the same trial's outcome flipped, is refused."""
+    from adadex_drake.eval.merge import MergeError, merge_evaluations
+    from adadex_drake.evaluate import main
+    out, _, _ = heuristic_run
+    cfg = json.loads((out / "config.json").read_text())
+    lines = (out / "trials.jsonl").read_text().splitlines(keepends=True)
+
+    def source(name, trial_lines, **changes):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({**cfg, **changes}))
+        (d / "trials.jsonl").write_text("".join(trial_lines))
+        return d
+
+    a, b = source("a", lines[:1]), source("b", lines)
+    assert main(["merge", str(tmp_path / "ab"), str(a), str(b)]) == 0
+    merged = [json.loads(x) for x in (tmp_path / "ab" / "trials.jsonl").read_text().splitlines()]
+    assert sorted(r["trial"] for r in merged) == [0, 1]
+    res = json.loads((tmp_path / "ab" / "results.json").read_text())
+    assert res["success"]["heuristic"]["seen"]["n"] == 2
+    mcfg = json.loads((tmp_path / "ab" / "config.json").read_text())
+    assert [m["trials"] for m in mcfg["merged_from"]] == [1, 2] and mcfg["seed"] == cfg["seed"]
+    assert "| heuristic |" in capsys.readouterr().out
+    assert main(["merge", str(tmp_path / "ab"), str(a)]) == 2  # the output already holds trials
+    with pytest.raises(MergeError, match="seed"):
+        merge_evaluations(tmp_path / "x", [a, source("other_seed", lines, seed=cfg["seed"] + 1)])
+    flipped = json.loads(lines[0])
+    flipped["success"] = not flipped["success"]
+    with pytest.raises(MergeError, match="differs"):
+        merge_evaluations(tmp_path / "y", [a, source("flipped", [json.dumps(flipped) + "\n"])])
+    with pytest.raises(MergeError, match="not an evaluation folder"):
+        merge_evaluations(tmp_path / "z", [tmp_path / "missing"])
+    assert not (tmp_path / "y" / "trials.jsonl").exists()
+
+
 def test_cli_rejects_unknown_methods_and_missing_weights(tmp_path, capsys):
     from adadex_drake.evaluate import main
     assert main(["--method", "heuristic,grasp-everything", "--out", str(tmp_path / "a")]) == 2
