@@ -12,10 +12,10 @@ the gap between training-time and deployed inputs is a measured number:
 - "none": every point "no contact"; and the training-mean pose.
 
 
-    python -m adadex_drake.training.pose_cmap_source --data data/seen.zarr [--weights DIR] [--pose DIR]
+    python -m adadex_drake.training.pose_cmap_source --data data/seen.zarr [--weights DIR] [--pose DIR] [--cmap DIR]
 
-``--weights`` holds ``cmap`` and ``pose`` checkpoints (default: the shipped weights); ``--pose`` overrides
-the pose checkpoint (a run folder ``runs/NAME/pose-<ablation>`` or a flat ``pose.json``'s folder). The split
+``--weights`` holds ``cmap`` and ``pose`` checkpoints (default: the shipped weights); ``--pose`` and
+``--cmap`` override one of them (a run folder ``runs/NAME/pose-<ablation>`` or a flat ``pose.json``'s folder). The split
 is the training CLI's (by object, ``--val-fraction``, ``--split-seed``). Output: one row per map source
 with the pose cost (the training loss's reconstruction terms), position error (m), rotation error (rad)
 and joint RMSE (rad); ``--json`` also writes them.
@@ -100,6 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True, help="attempt store (zarr) the pose generator was trained on")
     ap.add_argument("--weights", default=None, help="folder with cmap and pose checkpoints (default: shipped)")
     ap.add_argument("--pose", default=None, help="pose checkpoint folder overriding --weights' pose")
+    ap.add_argument("--cmap", default=None, help="contact-map checkpoint folder overriding --weights' cmap")
     ap.add_argument("--val-fraction", type=float, default=0.2)
     ap.add_argument("--split-seed", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0, help="seeds which other sample's map each one is given")
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     weights = Path(args.weights) if args.weights else shipped_weights_dir()
     try:
-        cmap_model = _load(weights, "cmap")
+        cmap_model = _load(Path(args.cmap) if args.cmap else weights, "cmap")
         pose_model = _load(Path(args.pose) if args.pose else weights, "pose")
         store = AttemptStore(args.data)
         kw = dict(val_fraction=args.val_fraction, seed=args.split_seed, successes_only=True)
@@ -131,8 +132,8 @@ def main(argv=None) -> int:
           f"{res['measured']['contact_fraction']:.3f} (training split); predicted vs measured contact / no "
           f"contact per point: {res['predicted']['point_contact_agreement']:.3f}")
     if args.json:
-        write_text_atomic(Path(args.json), json.dumps({"data": args.data, "weights": str(weights),
-                                                       "pose": args.pose, "seed": args.seed, "metrics": res}, indent=2))
+        write_text_atomic(Path(args.json), json.dumps({"data": args.data, "weights": str(weights), "pose": args.pose,
+                                                       "cmap": args.cmap, "seed": args.seed, "metrics": res}, indent=2))
     return 0
 
 
