@@ -33,9 +33,9 @@ import torch
 
 from adadex_drake.atomic_io import write_text_atomic
 from adadex_drake.data.dataset import GraspAttemptDataset
+from adadex_drake.data.schema import NUM_OBJECT_POINTS
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.models.checkpoints import load_checkpoint
-from adadex_drake.data.schema import NUM_OBJECT_POINTS
 from adadex_drake.models.pretrained import KINDS, _checkpoint, shipped_weights_dir
 from adadex_drake.training.metrics import mean_quaternion, state_errors
 from adadex_drake.training.tasks import PoseTask
@@ -56,7 +56,8 @@ def score_map_sources(cmap_model, pose_model, train: GraspAttemptDataset, val: G
     cmap_model.eval(), pose_model.eval()
     # The measured maps' contact fraction on the training split: the density the pose generator saw.
     density = float(np.mean([(train[i]["contact_map"] > 0).float().mean() for i in range(len(train))]))
-    other = torch.randperm(len(val), generator=torch.Generator().manual_seed(seed))  # another sample's map
+    # Another sample's map: a seeded permutation (a sample keeps its own only at a fixed point, ~1 in all).
+    other = torch.randperm(len(val), generator=torch.Generator().manual_seed(seed))
     preds = {k: [] for k in ("measured", "predicted", "predicted, density-matched", "measured, other sample",
                              "none")}
     targets, agree, fraction = [], [], []
