@@ -285,3 +285,4 @@ def test_pose_cmap_source_scores_the_pose_generator_as_its_validation_does(run_a
     assert 0.0 <= res["predicted"]["point_contact_agreement"] <= 1.0
     assert "measured" in capsys.readouterr().out
     assert pose_cmap_source.main(["--data", str(tmp_path / "missing.zarr"), "--weights", str(run_all)]) == 2
+    assert pose_cmap_source.main(["--data", str(store), "--weights", str(tmp_path)]) == 2  # no checkpoints there

@@ -35,7 +35,7 @@ from adadex_drake.atomic_io import write_text_atomic
 from adadex_drake.data.dataset import GraspAttemptDataset
 from adadex_drake.data.schema import NUM_OBJECT_POINTS
 from adadex_drake.data.store import AttemptStore
-from adadex_drake.models.checkpoints import load_checkpoint
+from adadex_drake.models.checkpoints import CheckpointError, load_checkpoint
 from adadex_drake.models.pretrained import KINDS, _checkpoint, shipped_weights_dir
 from adadex_drake.training.metrics import mean_quaternion, state_errors
 from adadex_drake.training.tasks import PoseTask
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         store = AttemptStore(args.data)
         kw = dict(val_fraction=args.val_fraction, seed=args.split_seed, successes_only=True)
         train, val = GraspAttemptDataset(store, "train", **kw), GraspAttemptDataset(store, "val", **kw)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if len(val) == 0 or len(train) == 0:
