@@ -22,7 +22,7 @@ from adadex_drake.eval.baselines import (FLEXION_JOINTS, ContactCountJudge, Move
 from adadex_drake.eval.methods import METHODS, MethodContext, MethodError, build_method, check_method
 from adadex_drake.eval.protocol import (EvalObject, TrialLog, TrialTask, _scenario_for, plan_trials, resolve_objects,
                                         trial_seed)
-from adadex_drake.eval.report import summarize, wilson_interval
+from adadex_drake.eval.report import sign_test_p, summarize, wilson_interval
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
 
@@ -257,6 +257,32 @@ def test_summary_counts_refinement_and_gain():
     g = res["gain_adadexgrasp_over_no_adaptation"]["seen"]
     assert g["gain_points"] == pytest.approx(30) and (g["only_a"], g["only_b"]) == (3, 0)
     assert g["paper_gain_points"] == 10
+
+
+def test_ablations_are_paired_with_adadexgrasp_and_sign_tested():
+    # 12 shared scenes: both lift 3, only the ablation 1, only adadexgrasp 7, neither 1; two scenes only
+    # the ablation ran (trial 12, 13) and one other split must not enter the pairs.
+    outcome = ["both"] * 3 + ["abl"] + ["ada"] * 7 + ["neither"]
+    recs = []
+    for i, o in enumerate(outcome):
+        split = "seen" if i < 6 else "unseen_objects"
+        recs.append(dict(method="adadexgrasp", split=split, category="box", object=f"box_{i % 2:02d}", trial=i,
+                         success=o in ("both", "ada"), reason=""))
+        recs.append(dict(method="ablation-image", split=split, category="box", object=f"box_{i % 2:02d}", trial=i,
+                         success=o in ("both", "abl"), reason=""))
+    recs += [dict(method="ablation-image", split="seen", category="box", object="box_00", trial=t, success=True,
+                  reason="") for t in (12, 13)]
+    recs.append(dict(method="heuristic", split="seen", category="box", object="box_00", trial=0, success=True,
+                     reason=""))
+    res = summarize(recs, {"methods": ["adadexgrasp", "ablation-image", "heuristic"]})
+    vs = res["ablations_vs_adadexgrasp"]
+    assert set(vs) == {"ablation-image"}  # only ablation-* methods are compared with the control
+    g = vs["ablation-image"]
+    assert g["pairs"] == 12 and (g["both"], g["only_a"], g["only_b"], g["neither"]) == (3, 1, 7, 1)
+    assert g["gain_points"] == pytest.approx(100 * (4 - 10) / 12)
+    # two-sided exact sign test on 8 discordant pairs split 1 / 7: 2 (C(8,0) + C(8,1)) / 2^8 = 18 / 256
+    assert g["sign_test_p"] == pytest.approx(18 / 256)
+    assert sign_test_p(0, 0) == 1.0 and sign_test_p(4, 4) == pytest.approx(1.0)
 
 
 # ---- a tiny real evaluation through the CLI -------------------------------------------------------

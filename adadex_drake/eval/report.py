@@ -6,7 +6,8 @@
   rate and its Wilson 95% interval; per method x category; refinement statistics of closed-loop methods
   (fraction of trials with >= 1 correction, iterations-to-success histogram among those, fraction of them
   succeeding within 3 iterations); the tactile analysis (average intensity vs object size and vs outcome);
-  the paired gain of adadexgrasp over no-adaptation; failure reasons; timing.
+  the paired gain of adadexgrasp over no-adaptation; every ``ablation-*`` method against adadexgrasp (its
+  control) on the scenes both ran, with an exact two-sided sign test; failure reasons; timing.
 - ``results.csv``: one row per (level, group, method): level "split" or "category".
 - ``results.md``: the paper's table layout (rows = methods; columns = seen / unseen objects / unseen
   categories; cells "rate% [lo, hi]") with the paper's numbers beside, the gain table next to the
@@ -36,7 +37,7 @@ import numpy as np
 from adadex_drake.atomic_io import write_bytes_atomic, write_text_atomic
 from adadex_drake.eval.protocol import TrialLog, write_json_atomic
 
-__all__ = ["PAPER_GAIN", "SPLIT_COLUMNS", "git_revision", "summarize", "wilson_interval", "write_report"]
+__all__ = ["PAPER_GAIN", "SPLIT_COLUMNS", "git_revision", "sign_test_p", "summarize", "wilson_interval", "write_report"]
 
 SPLIT_COLUMNS = {"seen": "Seen Objects", "unseen_objects": "Unseen Objects", "unseen_categories": "Unseen Categories",
                  "user": "User Objects"}
@@ -194,6 +195,29 @@ def _paired_gain(by_method: dict, a: str, b: str, splits: list[str]) -> dict:
     return out
 
 
+def sign_test_p(only_a: int, only_b: int) -> float:
+    """Exact two-sided sign test of paired binary outcomes: P(a split of the discordant pairs at least as
+    uneven as (only_a, only_b)) under "a and b are equally likely to win one"; 1.0 with no discordant pair."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    from scipy.stats import binomtest
+    return float(binomtest(only_a, n, 0.5, alternative="two-sided").pvalue)
+
+
+def _paired_vs_control(by_method: dict, control: str) -> dict:
+    """Every ``ablation-*`` method against ``control`` on the (object, trial) scenes both ran, all splits."""
+    out = {}
+    for m in by_method:
+        if not m.startswith("ablation-") or control not in by_method:
+            continue
+        g = _paired_gain(by_method, m, control, []).get("all")
+        if g:
+            g.pop("paper_gain_points", None)
+            out[m] = {**g, "sign_test_p": sign_test_p(g["only_a"], g["only_b"])}
+    return out
+
+
 def summarize(records: list[dict], config: dict | None = None) -> dict:
     """The results.json content."""
     from adadex_drake.eval.methods import METHODS
@@ -229,6 +253,9 @@ def summarize(records: list[dict], config: dict | None = None) -> dict:
             res["paper"][m] = {"row": spec.paper_name, **dict(zip(PAPER_SPLITS, spec.paper))}
     if "adadexgrasp" in by_method and "no-adaptation" in by_method:
         res["gain_adadexgrasp_over_no_adaptation"] = _paired_gain(by_method, "adadexgrasp", "no-adaptation", splits)
+    vs = _paired_vs_control(by_method, "adadexgrasp")
+    if vs:
+        res["ablations_vs_adadexgrasp"] = vs
     return res
 
 
@@ -277,6 +304,16 @@ def _markdown(res: dict, name: str) -> str:
                          f"{g['only_b']} / {g['neither']} |")
     else:
         lines.append("Needs both `adadexgrasp` and `no-adaptation` in the evaluation (paper: +10 / +4 / +24).")
+    vs = res.get("ablations_vs_adadexgrasp")
+    if vs:
+        lines += ["", "## Ablations against adadexgrasp (paired trials, all splits)", "",
+                  "The scenes both ran (same object, same trial index: the same seeds). Sign test: exact, two-sided, "
+                  "on the scenes only one of the two lifts.", "",
+                  "| Ablation | pairs | ablation | adadexgrasp | difference (points) | only abl. / only ada. | "
+                  "sign test p |", "|---|---|---|---|---|---|---|"]
+        for m, g in vs.items():
+            lines.append(f"| {m} | {g['pairs']} | {100 * g['rate_a']:.0f}% | {100 * g['rate_b']:.0f}% | "
+                         f"{g['gain_points']:+.0f} | {g['only_a']} / {g['only_b']} | {g['sign_test_p']:.2g} |")
     if res["refinement"]:
         lines += ["", "## Closed-loop refinement", "",
                   "Paper: refinement triggered in ~30% of the trials; > 90% of those succeed within < 3 "
