@@ -11,7 +11,7 @@ import pytest
 
 from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_tasks
 from adadex_drake.data.dataset import AdaptationPairDataset, GraspAttemptDataset, validation_objects
-from adadex_drake.data.executor import AttemptExecutor
+from adadex_drake.data.executor import OUTCOME_CODES, AttemptExecutor
 from adadex_drake.data.pairs import PAIR_KINDS, PAPER_PAIRING, PairingRule, build_pairs, pairwise_distance, write_pairs
 from adadex_drake.data.schema import FIELDS, SchemaError, validate_rows
 from adadex_drake.data.stats import compute_stats, write_report
@@ -177,6 +177,22 @@ def test_attempt_record_on_a_box():
     miss = ex.run(HandState(grasp.p + [0, 0, 0.10], grasp.q, grasp.j))
     assert not miss.success and "not lifted" in miss.reason
     assert np.all(miss.in_contact < 0.5)
+
+
+def test_an_attempt_whose_object_goes_through_the_table_is_a_labelled_failure():
+    """With the object moved under the table after the cameras saw it (as a point-contact squeeze can push
+    a thin object through), the attempt stops at once and is recorded as a failure, not a NaN crash."""
+    from pydrake.math import RigidTransform
+
+    ex = AttemptExecutor(_scenario())
+    obs = ex.observe(np.random.default_rng(0))
+    grasp = HeuristicGraspProposer(table_top_z=0.0).propose(obs.xyz_W)
+    rest_station = ex.station.GetMyMutableContextFromRoot(ex._rest_context)
+    ex.station.plant.SetFreeBodyPose(ex.station.plant_context(rest_station), ex.station.object_body,
+                                     RigidTransform([0.0, 0.0, -0.3]))
+    rec = ex.run(grasp)
+    assert not rec.success and rec.reason.startswith("object pushed through the table"), rec.reason
+    assert rec.outcome == OUTCOME_CODES["not_lifted"] and rec.sim_time < 0.05
 
 
 def _collect_cmd(out, cfg_path, extra=()):

@@ -120,6 +120,39 @@ def test_episode_closing_on_air_fails():
     assert np.all(result.tactile_force < 0.01)
 
 
+class _FixedGrasp(LeafSystem):
+    """A proposer that ignores the cloud and aims a fixed open-hand grasp above the table centre."""
+
+    def __init__(self):
+        super().__init__()
+        from pydrake.common.value import AbstractValue
+        from pydrake.perception import PointCloud
+
+        self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
+        self.DeclareVectorOutputPort("target_grasp", STATE_DIM, lambda c, o: o.SetFromVector(
+            HandState([0.0, 0.0, 0.15], [1.0, 0.0, 0.0, 0.0], np.zeros(22)).to_vector()))
+
+
+def test_an_object_under_the_table_ends_the_episode_at_once_as_a_failure():
+    # An object that tunnelled through the table (point contact, a hard squeeze) falls without end until
+    # its state is NaN; the episode must stop at the first step with the reason, not raise later.
+    from pydrake.math import RigidTransform
+
+    scenario = _scenario(object="box_00", seed=0)
+    pipeline = MakeGraspPipeline(scenario, proposer=_FixedGrasp())
+    station = pipeline.station
+
+    def under_the_table(station_context, rng):
+        X_WO = RigidTransform([0.0, 0.0, scenario.table.top_z - scenario.table.size[2] - 0.2])
+        station.plant.SetFreeBodyPose(station.plant_context(station_context), station.object_body, X_WO)
+        return X_WO
+
+    station.place_object = under_the_table
+    result = run_episode(scenario, pipeline=pipeline, log=lambda *a: None)
+    assert not result.success and result.reason.startswith("object pushed through the table"), result.reason
+    assert result.sim_time < 0.11  # the first 0.05 s step
+
+
 def test_push_test_pushes_the_held_object():
     from adadex_drake.eval.episode import SuccessCriteria
 

@@ -19,7 +19,7 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.systems.analysis import Simulator
 
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
-from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
+from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change, through_table_reason
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.sdf import PART_COLOURS
 from adadex_drake.hand.spec import shadow_hand_spec
@@ -101,8 +101,13 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     tactile = (np.zeros(6), np.zeros(6))
     step = 0.05
     drawn_prelifts = 0
+    through_table = ""
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
+        through_table = through_table_reason(station.object_pose(st_ctx).translation(), scenario.table.top_z,
+                                             scenario.table.size[2], ctx.get_time())
+        if through_table:
+            break  # ends here, before the falling body's state drifts to NaN
         status = status_port.Eval(seq_ctx)
         mode = status.mode
         prelifts = sum(1 for stage, _ in status.timeline if stage == "pre_lift")
@@ -125,7 +130,9 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     if "hold" in marks:
         slip, slip_angle = pose_change(marks["hold"][1], _X_PO(station, st_ctx))
     lift = scenario.sequencer.lift_height
-    if status.mode == Mode.FAILED:
+    if through_table:
+        reason = through_table
+    elif status.mode == Mode.FAILED:
         reason = status.failure or (pipeline.proposer.last_error if hasattr(pipeline.proposer, "last_error") else "")
     elif status.mode != Mode.DONE:
         reason = f"timeout: still in {status.mode.name.lower()} at {ctx.get_time():.1f} s"

@@ -6,6 +6,11 @@ Success (the paper's criterion, made exact):
   - held without slipping: from the start to the end of the hold after lift-off, the object's pose in the
     palm frame moves by less than `max_slip` (2 cm) and turns by less than `max_slip_angle` (15 deg).
 Both must hold. The failure reason names the first that does not.
+
+An episode also ends as a failure, as soon as it happens, when the object's origin drops below the
+underside of the table slab (`through_table_reason`): with point contact a hard squeeze against the table
+can push a thin object through it (tunnelling), after which it falls without end and the free body's
+quaternion drifts until the simulation produces NaN (Drake does not renormalize it, drake#14800).
 """
 
 from dataclasses import dataclass
@@ -25,6 +30,16 @@ class SuccessCriteria:
     push_rest: float = 0.2  # s between pushes
     push_max_displacement: float = 0.05  # m
     push_max_angle: float = float(np.deg2rad(15.0))  # rad
+
+
+def through_table_reason(p_WO: np.ndarray, table_top_z: float, table_thickness: float, t: float) -> str:
+    """"" while the object's origin p_WO (m, world) is above the table slab's underside, else the failure
+    reason. No resting or grasped object has its origin there, so crossing it means it went through."""
+    bottom = table_top_z - table_thickness
+    if float(p_WO[2]) >= bottom:
+        return ""
+    return (f"object pushed through the table at {t:.2f} s (its origin at z = {float(p_WO[2]):.3f} m, below the "
+            f"slab's underside at {bottom:.3f} m; a point-contact tunnelling artefact)")
 
 
 def pose_change(X0: RigidTransform, X1: RigidTransform) -> tuple[float, float]:
