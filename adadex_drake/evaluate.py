@@ -58,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--push-test", action="store_true",
                    help="stricter peer test: after the hold push the object with 1 g along +-x, +-y, +-z")
     p.add_argument("--out", help="output folder (created, or resumed)")
+    p.add_argument("--retry-errors", action="store_true",
+                   help="when resuming, also rerun the trials recorded with an error (after fixing its cause); "
+                        "each new record replaces the old one")
     p.add_argument("--list-methods", action="store_true", help="print the methods and exit")
     return p
 
@@ -181,6 +184,11 @@ def _run(argv) -> int:
     write_json_atomic(out / "config.json", merged_config(old, cfg))
     log = TrialLog(out / "trials.jsonl")
     done_records = log.load(repair=True, log=lambda m: print(m, file=sys.stderr))
+    if args.retry_errors:
+        retried = [r for r in done_records if r.get("error")]
+        done_records = [r for r in done_records if not r.get("error")]
+        if retried:
+            print(f"--retry-errors: rerunning {len(retried)} trial(s) that raised an error", file=sys.stderr)
     done = {TrialLog.key(r) for r in done_records}
     trials = plan_trials(methods, objects, args.trials_per_object, args.seed)
     todo = [t for t in trials if t.key not in done]
@@ -228,8 +236,8 @@ def _run(argv) -> int:
     files = write_report(out)
     _print_table(out)
     if errors:
-        print(f"warning: {errors} trial(s) raised an error and count as failures (see 'error' in {log.path})",
-              file=sys.stderr)
+        print(f"warning: {errors} trial(s) raised an error and count as failures (see 'error' in {log.path}; "
+              f"once fixed, rerun them with the same command and --retry-errors)", file=sys.stderr)
     print("wrote " + ", ".join(str(f) for f in [log.path, *files]))
     return 0
 

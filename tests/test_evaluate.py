@@ -393,3 +393,28 @@ def test_cli_rejects_unknown_methods_and_missing_weights(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "python -m adadex_drake.train" in err and "'cmap'" in err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # failed before creating anything
+
+
+def test_retry_errors_reruns_only_the_trials_that_raised(heuristic_run, tmp_path):
+    """A trial recorded with an error is kept as done on a plain resume, and rerun (its record replaced) with
+    --retry-errors; the other trial is not touched."""
+    import shutil
+
+    src, args, _ = heuristic_run
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    args = [*args[:-1], str(out)]
+    log = out / "trials.jsonl"
+    recs = [json.loads(line) for line in log.read_text().splitlines()]
+    broken = {**recs[1], "success": False, "error": "Traceback ...", "reason": "error: RuntimeError: NaN"}
+    log.write_text(json.dumps(recs[0]) + "\n" + json.dumps(broken) + "\n")
+    proc = _cli(*args)
+    assert proc.returncode == 0 and "2 already done, 0 to run" in proc.stdout
+    proc = _cli(*args, "--retry-errors")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1 already done, 1 to run" in proc.stdout and "rerunning 1 trial" in proc.stderr
+    after = {r["trial"]: r for r in TrialLog(log).load()}
+    assert after[0] == recs[0] and after[1]["error"] is None
+    assert after[1]["success"] == recs[1]["success"] and after[1]["seed"] == recs[1]["seed"]  # same trial again
+    res = json.loads((out / "results.json").read_text())
+    assert res["success"]["heuristic"]["seen"]["n"] == 2 and res["success"]["heuristic"]["seen"]["errors"] == 0
