@@ -28,7 +28,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W
-from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change, through_table_reason
+from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, off_table_reason, pose_change
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.reach_planner import PlanningError
@@ -38,7 +38,7 @@ from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_c
 from adadex_drake.systems.tactile_mapper import map_tactile
 
 # Failure codes stored with every attempt (the free-text reason is kept too; an object pushed through the
-# table is "not_lifted", its reason says so).
+# table or knocked off it is "not_lifted", its reason says which).
 OUTCOME_CODES = {"success": 0, "not_lifted": 1, "slipped": 2, "timeout": 3, "sequencer": 4}
 
 
@@ -180,11 +180,11 @@ class AttemptExecutor:
         table = self.scenario.table
 
         def monitor(root_context):
-            through = through_table_reason(self.station.object_pose(self.station_context).translation(),
-                                           table.top_z, table.size[2], root_context.get_time())
-            if through:  # the object tunnelled through the table: stop before its state drifts to NaN
-                snap["through_table"] = through
-                return EventStatus.ReachedTermination(None, "object went through the table")
+            off = off_table_reason(self.station.object_pose(self.station_context).translation(),
+                                       table.size, table.top_z, root_context.get_time())
+            if off:  # through the table or off it: stop before the falling body's state drifts to NaN
+                snap["off_table"] = off
+                return EventStatus.ReachedTermination(None, "object left the table")
             mode = Mode(int(mode_port.Eval(seq_ctx)[0]))
             if mode == Mode.PRE_LIFT and "prelift" not in snap:
                 snap["prelift"] = self._snapshot()
@@ -224,8 +224,8 @@ class AttemptExecutor:
         rise = float(X_WO_end.translation()[2] - obs.X_WO.translation()[2])
         if "hold" in snap:
             slip, slip_angle = pose_change(snap["hold"], self._X_PO())
-        if "through_table" in snap:
-            reason, outcome = snap["through_table"], OUTCOME_CODES["not_lifted"]
+        if "off_table" in snap:
+            reason, outcome = snap["off_table"], OUTCOME_CODES["not_lifted"]
         elif status.mode == Mode.DONE:
             reason = lift_failure_reason(rise, self.scenario.sequencer.lift_height, slip, slip_angle, self.criteria)
             outcome = OUTCOME_CODES["success"] if not reason else (

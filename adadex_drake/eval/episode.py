@@ -19,7 +19,7 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.systems.analysis import Simulator
 
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
-from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change, through_table_reason
+from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, off_table_reason, pose_change
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.sdf import PART_COLOURS
 from adadex_drake.hand.spec import shadow_hand_spec
@@ -101,12 +101,12 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     tactile = (np.zeros(6), np.zeros(6))
     step = 0.05
     drawn_prelifts = 0
-    through_table = ""
+    off_table = ""
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
-        through_table = through_table_reason(station.object_pose(st_ctx).translation(), scenario.table.top_z,
-                                             scenario.table.size[2], ctx.get_time())
-        if through_table:
+        off_table = off_table_reason(station.object_pose(st_ctx).translation(), scenario.table.size,
+                                          scenario.table.top_z, ctx.get_time())
+        if off_table:
             break  # ends here, before the falling body's state drifts to NaN
         status = status_port.Eval(seq_ctx)
         mode = status.mode
@@ -130,8 +130,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     if "hold" in marks:
         slip, slip_angle = pose_change(marks["hold"][1], _X_PO(station, st_ctx))
     lift = scenario.sequencer.lift_height
-    if through_table:
-        reason = through_table
+    if off_table:
+        reason = off_table
     elif status.mode == Mode.FAILED:
         reason = status.failure or (pipeline.proposer.last_error if hasattr(pipeline.proposer, "last_error") else "")
     elif status.mode != Mode.DONE:

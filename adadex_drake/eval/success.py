@@ -8,8 +8,8 @@ Success (the paper's criterion, made exact):
 Both must hold. The failure reason names the first that does not.
 
 An episode also ends as a failure, as soon as it happens, when the object's origin drops below the
-underside of the table slab (`through_table_reason`): with point contact a hard squeeze against the table
-can push a thin object through it (tunnelling), after which it falls without end and the free body's
+underside of the table slab (`off_table_reason`): with point contact a hard squeeze against the table
+can push a thin object through it (tunnelling), or the hand can knock it off; after either it falls without end and the free body's
 quaternion drifts until the simulation produces NaN (Drake does not renormalize it, drake#14800).
 """
 
@@ -32,14 +32,18 @@ class SuccessCriteria:
     push_max_angle: float = float(np.deg2rad(15.0))  # rad
 
 
-def through_table_reason(p_WO: np.ndarray, table_top_z: float, table_thickness: float, t: float) -> str:
-    """"" while the object's origin p_WO (m, world) is above the table slab's underside, else the failure
-    reason. No resting or grasped object has its origin there, so crossing it means it went through."""
-    bottom = table_top_z - table_thickness
-    if float(p_WO[2]) >= bottom:
+def off_table_reason(p_WO: np.ndarray, table_size, table_top_z: float, t: float) -> str:
+    """"" while the object's origin p_WO (m, world; the table top centred on the world origin) is above the
+    table slab's underside, else the failure reason: pushed through the table (above the slab's footprint)
+    or fell off it. No resting or grasped object has its origin there."""
+    bottom = table_top_z - float(table_size[2])
+    z = float(p_WO[2])
+    if z >= bottom:
         return ""
-    return (f"object pushed through the table at {t:.2f} s (its origin at z = {float(p_WO[2]):.3f} m, below the "
-            f"slab's underside at {bottom:.3f} m; a point-contact tunnelling artefact)")
+    if abs(float(p_WO[0])) <= 0.5 * float(table_size[0]) and abs(float(p_WO[1])) <= 0.5 * float(table_size[1]):
+        return (f"object pushed through the table at {t:.2f} s (its origin at z = {z:.3f} m, below the slab's "
+                f"underside at {bottom:.3f} m; a point-contact tunnelling artefact)")
+    return f"object fell off the table at {t:.2f} s"
 
 
 def pose_change(X0: RigidTransform, X1: RigidTransform) -> tuple[float, float]:
