@@ -9,8 +9,9 @@ Both must hold. The failure reason names the first that does not.
 
 An episode also ends as a failure, as soon as it happens, when the object's origin drops below the
 underside of the table slab (`off_table_reason`): with point contact a hard squeeze against the table
-can push a thin object through it (tunnelling), or the hand can knock it off; after either it falls without end and the free body's
-quaternion drifts until the simulation produces NaN (Drake does not renormalize it, drake#14800).
+can push a thin object through it (tunnelling), or the hand can knock it off. After either it falls
+without end, and the free body's quaternion drifts until the simulation produces NaN (Drake does not
+renormalize it, drake#14800).
 """
 
 from dataclasses import dataclass
