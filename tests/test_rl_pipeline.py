@@ -151,15 +151,21 @@ def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "adadex_drake.rl", "train", "--objects", "box_00", "--steps", "100000", "--envs", "1",
            "--out", str(out), "--seed", "0", "--config", str(cfg)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    err_path = tmp_path / "stderr.txt"  # quoted in the assertion messages: a failure here says why
+    with open(err_path, "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+    def stderr_tail() -> str:
+        return err_path.read_text(errors="replace")[-3000:]
+
     deadline = time.time() + 300  # start-up (imports, station build, first render) is slow on a loaded machine
     while time.time() < deadline and proc.poll() is None and not (out / "checkpoints" / "ppo_32_steps.zip").exists():
         time.sleep(0.5)
-    assert proc.poll() is None, f"training exited early with {proc.returncode}"
-    assert (out / "checkpoints" / "ppo_32_steps.zip").exists(), "no checkpoint within 300 s"
+    assert proc.poll() is None, f"training exited early with {proc.returncode}:\n{stderr_tail()}"
+    assert (out / "checkpoints" / "ppo_32_steps.zip").exists(), f"no checkpoint within 300 s:\n{stderr_tail()}"
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=120) == 130
+    rc = proc.wait(timeout=120)
+    assert rc == 130, f"exit status {rc} after SIGTERM:\n{stderr_tail()}"
     ckpt, steps = latest_checkpoint(out)
     assert ckpt is not None and steps >= 32
     summary = train(_tiny(), out=out, steps=steps + 16, envs=1, seed=0, log=lambda *a: None)
