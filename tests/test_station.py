@@ -7,6 +7,7 @@ from pydrake.systems.framework import LeafSystem
 from adadex_drake.diagrams.pipeline import MakeGraspPipeline
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W, run_episode
+from adadex_drake.eval.success import off_table_reason
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
 from adadex_drake.planning.reach_planner import ReachPlanner
@@ -151,8 +152,6 @@ def test_an_object_under_the_table_ends_the_episode_at_once_as_a_failure():
     result = run_episode(scenario, pipeline=pipeline, log=lambda *a: None)
     assert not result.success and result.reason.startswith("object pushed through the table"), result.reason
     assert result.sim_time < 0.11  # the first 0.05 s step
-    from adadex_drake.eval.success import off_table_reason
-
     size = scenario.table.size  # 0.8 x 0.8 m, 5 cm thick, top at z = 0
     assert off_table_reason([0.0, 0.0, -0.049], size, 0.0, 1.0) == ""  # sunk into the slab, not yet below it
     assert off_table_reason([0.5, 0.0, -0.2], size, 0.0, 1.0) == "object fell off the table at 1.00 s"

@@ -208,8 +208,10 @@ def sign_test_p(only_a: int, only_b: int) -> float:
 def _paired_vs_control(by_method: dict, control: str) -> dict:
     """Every ``ablation-*`` method against ``control`` on the (object, trial) scenes both ran, all splits."""
     out = {}
+    if control not in by_method:
+        return out
     for m in by_method:
-        if not m.startswith("ablation-") or control not in by_method:
+        if not m.startswith("ablation-"):
             continue
         g = _paired_gain(by_method, m, control, []).get("all")
         if g:
