@@ -215,8 +215,8 @@ def test_collect_resumes_after_a_kill_without_loss_or_duplicates(tmp_path):
     proc = subprocess.Popen(_collect_cmd(out, cfg), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     shards = out / "shards"
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
+    hang_guard = time.monotonic() + 1800  # not a time limit: it only ends a run that hangs
+    while time.monotonic() < hang_guard and proc.poll() is None:
         if shards.exists() and len([p for p in shards.iterdir() if p.is_dir() and not p.name.startswith(".")]) >= 1:
             break
         time.sleep(0.2)
@@ -226,7 +226,7 @@ def test_collect_resumes_after_a_kill_without_loss_or_duplicates(tmp_path):
     first = sorted(p.name for p in shards.iterdir() if p.is_dir() and not p.name.startswith("."))
     assert 1 <= len(first) < 4
     kept = {n: (shards / n / "zarr.json").stat().st_mtime_ns for n in first}
-    done = subprocess.run(_collect_cmd(out, cfg), env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(_collect_cmd(out, cfg), env=env, capture_output=True, text=True, timeout=1800)
     assert done.returncode == 0, done.stderr[-2000:]
     store = AttemptStore(out)
     names = store.shard_names()

@@ -286,7 +286,7 @@ def test_ablations_are_paired_with_adadexgrasp_and_sign_tested():
 
 
 # ---- a tiny real evaluation through the CLI -------------------------------------------------------
-def _cli(*args, timeout=110):
+def _cli(*args, timeout=1800):  # a hang guard, not a time limit
     return subprocess.run([sys.executable, "-m", "adadex_drake.evaluate", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=Path(__file__).resolve().parents[1])
 

@@ -224,3 +224,14 @@ def test_hardware_station_exports_the_simulated_stations_ports_and_builds_the_sa
     assert pipeline.station is hw
     with pytest.raises(ValueError, match="hardware=True"):
         MakeGraspStation(scenario, lcm=lcm)
+
+
+def test_parse_simulate_output():
+    from adadex_drake.eval.lcm_roundtrip import parse_simulate_output
+
+    text = ("stage timeline (s):\n    0.00  reach\n    1.34  approach\ntactile at the first pre-lift (pad):\n"
+            "object rise 0.188 m, slip in hand during hold 0.04 cm\nresult: failure: planning: no target\n")
+    out = parse_simulate_output(text)
+    assert out["timeline"] == [("reach", 0.0), ("approach", 1.34)]
+    assert out["object_rise"] == pytest.approx(0.188) and not out["success"]
+    assert out["reason"] == "planning: no target"

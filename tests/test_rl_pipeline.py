@@ -140,7 +140,41 @@ def test_ppo_method_runs_the_policy_in_the_evaluation_protocol(run, tmp_path):
     assert [s for s, _ in rec["timeline"]] == ["policy", "hold", "done"]
 
 
+def test_a_stop_request_ends_training_at_a_step_with_a_checkpoint_and_resumes(tmp_path):
+    """In-process and deterministic: a signal already recorded stops `learn` at its first step."""
+    import signal
+
+    from adadex_drake.rl.stop_request import StopRequest, TrainingInterrupted
+    out = tmp_path / "run"
+    stop = StopRequest()
+    stop.requested = signal.SIGTERM
+    with pytest.raises(TrainingInterrupted, match="SIGTERM at 1 steps") as info:
+        train(_tiny(), out=out, steps=64, envs=1, seed=0, log=lambda *a: None, stop=stop)
+    assert info.value.steps == 1 and latest_checkpoint(out) == (out / "checkpoints" / "ppo_1_steps.zip", 1)
+    assert not (out / "final_model.zip").exists()
+    summary = train(_tiny(), out=out, steps=17, envs=1, seed=0, log=lambda *a: None)
+    assert summary["steps"] == 17 and (out / "final_model.zip").is_file()
+
+
+def test_stop_request_records_the_first_signal_and_raises_on_the_second():
+    import signal
+
+    from adadex_drake.rl.stop_request import StopRequest
+    before = signal.getsignal(signal.SIGTERM)
+    with StopRequest() as stop:
+        signal.raise_signal(signal.SIGTERM)  # the handler runs in this thread before the next line
+        assert stop.requested == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp_path):
+    """The CLI end to end: SIGTERM once the first checkpoint is on disk -> a checkpoint, exit status 130.
+
+    Nothing here depends on timing: the signal is only recorded (`rl.stop_request`) and acted on at the next
+    environment step, wherever it lands. The waits are hang guards, far beyond a loaded machine's start-up.
+    """
     import os
     import signal
     import subprocess
@@ -158,14 +192,16 @@ def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp
     def stderr_tail() -> str:
         return err_path.read_text(errors="replace")[-3000:]
 
-    deadline = time.time() + 300  # start-up (imports, station build, first render) is slow on a loaded machine
-    while time.time() < deadline and proc.poll() is None and not (out / "checkpoints" / "ppo_32_steps.zip").exists():
+    first = out / "checkpoints" / "ppo_32_steps.zip"
+    hang_guard = time.monotonic() + 1800
+    while proc.poll() is None and not first.exists() and time.monotonic() < hang_guard:
         time.sleep(0.5)
     assert proc.poll() is None, f"training exited early with {proc.returncode}:\n{stderr_tail()}"
-    assert (out / "checkpoints" / "ppo_32_steps.zip").exists(), f"no checkpoint within 300 s:\n{stderr_tail()}"
+    assert first.exists(), f"no checkpoint after 30 minutes:\n{stderr_tail()}"
     proc.send_signal(signal.SIGTERM)
-    rc = proc.wait(timeout=120)
+    rc = proc.wait(timeout=1800)
     assert rc == 130, f"exit status {rc} after SIGTERM:\n{stderr_tail()}"
+    assert "run the same command again to resume" in stderr_tail(), stderr_tail()
     ckpt, steps = latest_checkpoint(out)
     assert ckpt is not None and steps >= 32
     summary = train(_tiny(), out=out, steps=steps + 16, envs=1, seed=0, log=lambda *a: None)

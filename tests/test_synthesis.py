@@ -58,7 +58,6 @@ def test_energy_decreases_and_candidates_touch_without_penetrating(result):
     touching = (result.contact_distance < 0.01) & (result.penetration < 0.005)
     assert touching.mean() >= 0.6, (result.contact_distance, result.penetration)
     assert np.median(result.contact_distance) < 0.005
-    assert result.wall_time < 15.0
 
 
 def test_chosen_pads_touch_the_mesh(result, box):

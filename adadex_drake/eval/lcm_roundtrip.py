@@ -5,7 +5,8 @@
 only interface is loopback (`unshare -n`), talking UDP multicast there, so no packet can reach a real
 network interface. `compare_with_in_process` runs the same scenario and seed in one process
 (`eval.episode.run_episode`) and reports whether the outcomes agree. Used by
-`benchmarks/hardware_roundtrip.py` and `tests/test_hardware_episode.py`.
+`benchmarks/hardware_roundtrip.py` (not a unit test: both processes are paced at real time, so
+its agreement depends on the machine's load).
 
 Needs Linux, root (or unprivileged user namespaces) and the `unshare` and `ip` tools;
 `private_namespace_unavailable()` says why not when they are missing.

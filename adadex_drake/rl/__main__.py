@@ -43,13 +43,24 @@ def main(argv=None) -> int:
     import torch
     torch.set_num_threads(1)
     command = shlex.join(["python", "-m", "adadex_drake.rl", *argv])
+    if args.command == "train":
+        from adadex_drake.rl.stop_request import StopRequest
+        # Installed for the whole command and restored only once the exit status is settled, so a signal
+        # anywhere in it (start-up, training, the checkpoint, closing the workers) ends the same way.
+        with StopRequest() as stop:
+            return _run(args, command, stop)
+    return _run(args, command, None)
+
+
+def _run(args, command: str, stop) -> int:
+    from adadex_drake.rl.stop_request import TrainingInterrupted
     try:
         if args.command == "train":
             from adadex_drake.rl.train import load_config_for, train
             if args.envs < 1 or args.steps < 1:
                 raise ValueError("--envs and --steps must be >= 1")
             train(load_config_for(args), out=args.out, steps=args.steps, envs=args.envs, seed=args.seed,
-                  command=command)
+                  command=command, stop=stop)
         else:
             from adadex_drake.rl.rollout import rollout_to_store
             objects = [o.strip() for o in args.objects.split(",")] if args.objects else None
@@ -59,7 +70,7 @@ def main(argv=None) -> int:
                              command=command)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         raise SystemExit(f"python -m adadex_drake.rl: error: {e}") from None
-    except KeyboardInterrupt:
+    except (TrainingInterrupted, KeyboardInterrupt):
         print("interrupted; run the same command again to resume", file=sys.stderr)
         return 130
     return 0

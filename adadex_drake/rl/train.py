@@ -13,16 +13,17 @@ Run folder:
     OUT/summary.json                final numbers: rolling training success rate, deterministic evaluation
 
 Resumable: run the same command again and it loads the latest checkpoint and continues counting steps
-(SB3 `reset_num_timesteps=False`); Ctrl-C, SIGINT or SIGTERM writes a checkpoint first. A finished run is a no-op that prints
+(SB3 `reset_num_timesteps=False`); Ctrl-C, SIGINT or SIGTERM ends the current step and writes a checkpoint
+(`rl.stop_request`). A finished run is a no-op that prints
 its summary. Workers are spawned (Drake, VTK and torch do not survive a fork) with one torch thread each.
 """
 
+import contextlib
 import json
 import os
 import platform
 import re
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -30,6 +31,7 @@ import numpy as np
 
 from adadex_drake.atomic_io import atomic_path, save_figure_atomic, write_json_atomic, write_text_atomic
 from adadex_drake.rl.config import RLConfig, dump_yaml, load_rl_config
+from adadex_drake.rl.stop_request import StopRequest, TrainingInterrupted
 
 _CKPT = re.compile(r"ppo_(\d+)_steps\.zip$")
 
@@ -68,7 +70,19 @@ def make_vec_env(cfg: RLConfig, envs: int, seed: int):
     fns = [make_env(text, rank=i, seed=seed) for i in range(envs)]
     if envs == 1:
         return DummyVecEnv(fns)
-    return SubprocVecEnv(fns, start_method="spawn")
+    return SubprocVecEnv([_ignoring_stop_signals(fn) for fn in fns], start_method="spawn")
+
+
+def _ignoring_stop_signals(env_fn):
+    """Wraps a worker's env factory so the worker ignores SIGINT / SIGTERM: Ctrl-C reaches the whole process
+    group, and a worker killed mid-step would break the pipe the trainer needs to finish the step, write
+    its checkpoint and close the workers (which then exit on the close message, or on EOF)."""
+    def _init():
+        import signal
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_IGN)
+        return env_fn()
+    return _init
 
 
 def _callbacks(out: Path, cfg: RLConfig, total: int):
@@ -112,6 +126,17 @@ def _callbacks(out: Path, cfg: RLConfig, total: int):
             return True
 
     return [Progress(), Checkpoint()]
+
+
+def stop_on_request_callback(stop: StopRequest):
+    """An SB3 callback that ends `learn` at the next environment step once `stop` has a signal."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _StopOnRequest(BaseCallback):
+        def _on_step(self) -> bool:
+            return not stop.requested
+
+    return _StopOnRequest()
 
 
 def _rolling(model) -> dict:
@@ -203,8 +228,13 @@ def evaluate_policy_success(model, venv, episodes: int) -> dict:
             "mean_reward": float(np.mean([r["reward"] for r in records])), "records": records}
 
 
-def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, command: str = "", log=print) -> dict:
-    """Trains (or resumes) a PPO policy into `out` until `steps` environment steps; returns the summary."""
+def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, command: str = "", log=print,
+          stop: StopRequest | None = None) -> dict:
+    """Trains (or resumes) a PPO policy into `out` until `steps` environment steps; returns the summary.
+
+    SIGINT / SIGTERM (recorded by `stop`, or by a `StopRequest` installed here for the call) end the current
+    environment step, write a checkpoint and raise `TrainingInterrupted`; the same call then resumes.
+    """
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import CSVOutputFormat, Logger
@@ -257,17 +287,16 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
     model.set_logger(Logger(str(out / "logs"), [CSVOutputFormat(str(out / "logs" / f"progress-{done_steps}.csv"))]))
     wall0 = time.perf_counter()
     remaining = steps - model.num_timesteps
-    restore = _interrupt_on_signals()
-    try:
+    with StopRequest() if stop is None else contextlib.nullcontext(stop) as stop:
         if remaining > 0:
-            model.learn(total_timesteps=remaining, callback=_callbacks(out, cfg, steps), reset_num_timesteps=False)
-    except KeyboardInterrupt:
-        save_model_atomic(model, out / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip")
-        venv.close()
-        log(f"interrupted at {model.num_timesteps} steps; checkpoint written, run the same command to resume")
-        raise
-    finally:
-        restore()
+            model.learn(total_timesteps=remaining, callback=[*_callbacks(out, cfg, steps), stop_on_request_callback(stop)],
+                        reset_num_timesteps=False)
+        if stop.requested and model.num_timesteps < steps:
+            # Back from `learn` at a step boundary: nothing is half done, so this is the same every time.
+            save_model_atomic(model, out / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip")
+            venv.close()
+            log(f"interrupted at {model.num_timesteps} steps; checkpoint written, run the same command to resume")
+            raise TrainingInterrupted(int(model.num_timesteps), stop.requested)
     save_model_atomic(model, final)
     plot_curve(out)
     train_rate = float(np.mean(model.ep_success_buffer)) if model.ep_success_buffer else float("nan")
@@ -289,20 +318,6 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
     plot_curve(out)  # again, with the deterministic evaluation
     log(f"done: {json.dumps(_brief(summary))}")
     return summary
-
-
-def _interrupt_on_signals():
-    """SIGTERM, and SIGINT even where the shell started the job with SIGINT ignored (a background job of a
-    non-interactive shell), raise KeyboardInterrupt, so `kill` checkpoints the run. Returns a restorer."""
-    import signal
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    old = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
-    return lambda: [signal.signal(sig, h) for sig, h in old.items()]
 
 
 def _brief(summary: dict) -> dict:
