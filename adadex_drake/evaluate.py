@@ -59,8 +59,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="stricter peer test: after the hold push the object with 1 g along +-x, +-y, +-z")
     p.add_argument("--out", help="output folder (created, or resumed)")
     p.add_argument("--retry-errors", action="store_true",
-                   help="when resuming, also rerun the trials recorded with an error (after fixing its cause); "
+                   help="when resuming, also rerun the trials recorded with an error (the trial raised, or its "
+                        "judge / corrector did; after fixing the cause); "
                         "each new record replaces the old one")
+    p.add_argument("--strict", action="store_true",
+                   help="stop when a mesh file of --objects cannot be imported (default: skip it, say why, and "
+                        "list it in the report)")
     p.add_argument("--list-methods", action="store_true", help="print the methods and exit")
     return p
 
@@ -134,8 +138,9 @@ def _run(argv) -> int:
     from tqdm import tqdm
 
     from adadex_drake.eval.methods import MethodError, check_method
-    from adadex_drake.eval.protocol import (EvalConfig, TrialLog, TrialTask, check_resumable, merged_config,
-                                            plan_trials, resolve_objects, run_trials, write_json_atomic)
+    from adadex_drake.eval.protocol import (EvalConfig, TrialLog, TrialTask, check_resumable, error_text,
+                                            has_error, merged_config, plan_trials, resolve_objects, run_trials,
+                                            write_json_atomic)
     from adadex_drake.eval.report import write_report
     from adadex_drake.objects import MeshImportError
     from adadex_drake.objects.registry import UnknownObjectError
@@ -160,10 +165,17 @@ def _run(argv) -> int:
             check_method(m, ctx)
         except (MethodError, NotImplementedError) as e:
             return fail(str(e))
+    skipped = None if args.strict else []
     try:
-        objects = resolve_objects(args.split, args.objects, scale=args.scale)
+        objects = resolve_objects(args.split, args.objects, scale=args.scale, skipped=skipped)
     except (UnknownObjectError, MeshImportError, ValueError, FileNotFoundError) as e:
-        return fail(str(e))
+        return fail(str(e) + (" (--strict: stopping at the first mesh that cannot be imported)"
+                              if args.strict and isinstance(e, MeshImportError) else ""))
+    for s in skipped or []:
+        print(f"skipping {s['file']}: {s['reason']}", file=sys.stderr)
+    if skipped:
+        print(f"{len(skipped)} mesh file(s) skipped, {len(objects)} object(s) kept (--strict stops instead); "
+              "the report lists them", file=sys.stderr)
     try:
         scenario = load_scenario(filename=args.scenario) if args.scenario else load_scenario()
         scenario.contact = args.contact
@@ -174,6 +186,7 @@ def _run(argv) -> int:
         return fail(str(e))
     cfg.scenario_yaml = yaml_dump_typed(scenario)
     cfg.objects = [o.__dict__.copy() for o in objects]
+    cfg.skipped_objects = list(skipped or [])
 
     out = Path(args.out)
     try:
@@ -185,10 +198,10 @@ def _run(argv) -> int:
     log = TrialLog(out / "trials.jsonl")
     done_records = log.load(repair=True, log=lambda m: print(m, file=sys.stderr))
     if args.retry_errors:
-        retried = [r for r in done_records if r.get("error")]
-        done_records = [r for r in done_records if not r.get("error")]
+        retried = [r for r in done_records if has_error(r)]
+        done_records = [r for r in done_records if not has_error(r)]
         if retried:
-            print(f"--retry-errors: rerunning {len(retried)} trial(s) that raised an error", file=sys.stderr)
+            print(f"--retry-errors: rerunning {len(retried)} trial(s) recorded with an error", file=sys.stderr)
     done = {TrialLog.key(r) for r in done_records}
     trials = plan_trials(methods, objects, args.trials_per_object, args.seed)
     todo = [t for t in trials if t.key not in done]
@@ -216,9 +229,9 @@ def _run(argv) -> int:
             log.append(rec)
             tally[rec["method"]][0] += int(bool(rec["success"]))
             tally[rec["method"]][1] += 1
-            if rec.get("error"):
+            if has_error(rec):
                 errors += 1
-                tqdm.write(f"trial {rec['method']} / {rec['object']} #{rec['trial']} raised: {rec['reason']}")
+                tqdm.write(f"trial {rec['method']} / {rec['object']} #{rec['trial']}: error: {error_text(rec)}")
             bar.update(1)
             bar.set_postfix_str(postfix())
     except KeyboardInterrupt:
@@ -236,7 +249,7 @@ def _run(argv) -> int:
     files = write_report(out)
     _print_table(out)
     if errors:
-        print(f"warning: {errors} trial(s) raised an error and count as failures (see 'error' in {log.path}; "
+        print(f"warning: {errors} trial(s) recorded an error (see 'error' and 'refinement_errors' in {log.path}; "
               f"once fixed, rerun them with the same command and --retry-errors)", file=sys.stderr)
     print("wrote " + ", ".join(str(f) for f in [log.path, *files]))
     return 0

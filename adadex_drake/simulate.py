@@ -122,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     if "probabilities" in result.extras:
         probs = ", ".join(f"{p:.2f}" for p in result.extras["probabilities"])
         print(f"closed loop: {result.extras['iterations']} correction(s); classifier y_k = [{probs}]")
+    for err in result.extras.get("refinement_errors", []):  # the loop lifted instead: say why, loudly
+        print(f"closed-loop error at iteration {err['iteration']} ({err['time']:.2f} s), {err['component']}: "
+              f"{err['error']}", file=sys.stderr)
     print("tactile at the first pre-lift (pad: force N, intensity):")
     for pad, f, c in zip(shadow_hand_spec().pad_names(), result.tactile_force, result.tactile_intensity):
         print(f"  {pad:>4}: {f:6.2f} N  {c:4.2f}")

@@ -86,6 +86,41 @@ def test_resolve_objects_splits_names_and_bad_input(tmp_path):
     assert user[0].spec == str((tmp_path / "carton.obj").resolve())
 
 
+def test_objects_that_cannot_be_imported_are_skipped_with_the_reason_or_stop_a_strict_run(tmp_path):
+    import trimesh
+
+    from adadex_drake.objects import MeshImportError
+    trimesh.creation.box((0.05, 0.04, 0.08)).export(tmp_path / "carton.obj")
+    sheet = trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], [[0, 1, 2]])
+    sheet.export(tmp_path / "napkin.obj")
+    skipped = []
+    objects = resolve_objects("seen", str(tmp_path), skipped=skipped)
+    assert [o.key for o in objects] == ["carton"]
+    assert skipped == [{"file": str((tmp_path / "napkin.obj").resolve()),
+                        "reason": "the mesh is flat (all vertices lie in one plane), so it has zero volume"}]
+    with pytest.raises(MeshImportError, match="napkin.obj.*flat"):
+        resolve_objects("seen", str(tmp_path))  # strict
+    (tmp_path / "carton.obj").unlink()
+    with pytest.raises(ValueError, match=r"none of the 1 mesh file\(s\) could be imported.*napkin.obj.*flat"):
+        resolve_objects("seen", str(tmp_path), skipped=[])
+
+
+def test_the_report_lists_the_skipped_objects(tmp_path):
+    from adadex_drake.eval.report import write_report
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"methods": ["heuristic"], "skipped_objects": [
+        {"file": "/data/scans/napkin.obj", "reason": "the mesh is flat (all vertices lie in one plane)"}]}))
+    TrialLog(out / "trials.jsonl").append({"method": "heuristic", "split": "user", "category": "user",
+                                           "object": "carton", "trial": 0, "success": True, "error": None})
+    write_report(out)
+    md = (out / "results.md").read_text()
+    assert "**Objects skipped (1): the mesh could not be imported**" in md
+    assert "- `napkin.obj`: the mesh is flat (all vertices lie in one plane)" in md
+    res = json.loads((out / "results.json").read_text())
+    assert res["config"]["skipped_objects"][0]["file"] == "/data/scans/napkin.obj"
+
+
 # ---- trial log ----------------------------------------------------------------------------------------
 def test_trial_log_drops_a_truncated_last_line(tmp_path):
     log = TrialLog(tmp_path / "trials.jsonl")
@@ -285,6 +320,54 @@ def test_ablations_are_paired_with_adadexgrasp_and_sign_tested():
     assert sign_test_p(0, 0) == 1.0 and sign_test_p(4, 4) == pytest.approx(1.0)
 
 
+# ---- errors of the closed loop reach the record and the report -------------------------------------
+def test_a_raising_judge_is_in_the_trial_record_and_the_reports_error_count(tmp_path):
+    """A diagram with the heuristic proposer and a closed loop whose judge raises: the grasp is lifted as it
+    is (the episode ends safely), and the record, the summary and results.md say the judge failed."""
+    import time
+
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.episode import run_episode
+    from adadex_drake.eval.protocol import Trial, episode_record, has_error, new_record
+    from adadex_drake.eval.report import write_report
+    from adadex_drake.systems.grasp_refinement import GraspRefinement
+
+    class BrokenJudge:
+        def probability(self, p_vt_C, hand_cloud_C, state_C):
+            raise RuntimeError("classifier checkpoint is for another hand")
+
+    class KeepTarget:
+        def propose(self, p_vt_C, hand_cloud_C, state_C, target_C):
+            return target_C
+
+    trial = Trial("adadexgrasp", "seen", "box", "box_00", "box_00", 1.0, 0, trial_seed(0, "box_00", 0))
+    scenario = _scenario_for(TrialTask(trial, "contact: point\nsequencer: {hold_time: 0.3}\n", MethodContext()))
+    proposer = build_method("heuristic", MethodContext(seed=trial.seed), scenario).proposer
+    refinement = GraspRefinement(BrokenJudge(), KeepTarget(), mapping_radius=scenario.tactile.mapping_radius)
+    pipeline = MakeGraspPipeline(scenario, proposer=proposer, refinement=refinement)
+    wall0 = time.perf_counter()
+    result = run_episode(scenario, pipeline=pipeline, max_sim_time=10.0, log=lambda *a: None)
+    assert [s for s, _ in result.timeline][-3:] == ["lift", "hold", "done"]  # lifted as it was, and ended
+    rec = episode_record(new_record(trial), result, scenario, closed_loop=True, wall0=wall0)
+    (err,) = rec["refinement_errors"]
+    assert err["component"] == "judge" and err["iteration"] == 0 and err["time"] > 1.0
+    assert err["error"] == "RuntimeError: classifier checkpoint is for another hand"
+    assert has_error(rec) and rec["error"] is None and rec["iterations"] == 0 and rec["probabilities"] == []
+
+    out = tmp_path / "eval"
+    out.mkdir()
+    log = TrialLog(out / "trials.jsonl")
+    log.append(rec)
+    ok = dict(rec, trial=1, refinement_errors=[])
+    log.append(ok)
+    write_report(out)
+    res = json.loads((out / "results.json").read_text())
+    a = res["success"]["adadexgrasp"]["all"]
+    assert (a["n"], a["errors"], a["raised"], a["refinement_errors"]) == (2, 1, 0, 1)
+    md = (out / "results.md").read_text()
+    assert "adadexgrasp: 1 (0 raised and count as failures, 1 with a judge / corrector error" in md
+
+
 # ---- a tiny real evaluation through the CLI -------------------------------------------------------
 def _cli(*args, timeout=1800):  # a hang guard, not a time limit
     return subprocess.run([sys.executable, "-m", "adadex_drake.evaluate", *args], capture_output=True, text=True,
@@ -393,6 +476,24 @@ def test_cli_rejects_unknown_methods_and_missing_weights(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "python -m adadex_drake.train" in err and "'cmap'" in err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # failed before creating anything
+
+
+def test_cli_strict_stops_at_a_mesh_that_cannot_be_imported(tmp_path, capsys):
+    import trimesh
+
+    from adadex_drake.evaluate import main
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    trimesh.creation.box((0.05, 0.04, 0.08)).export(scans / "carton.obj")
+    trimesh.creation.box((5.0, 4.0, 8.0)).export(scans / "wardrobe.obj")  # metres: no hand grasps it
+    assert main(["--method", "heuristic", "--objects", str(scans), "--strict", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "wardrobe.obj" in err and "largest extent is 8 m" in err and "--strict" in err
+    (scans / "carton.obj").unlink()
+    assert main(["--method", "heuristic", "--objects", str(scans), "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "none of the 1 mesh file(s) could be imported" in err and "wardrobe.obj" in err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
 def test_retry_errors_reruns_only_the_trials_that_raised(heuristic_run, tmp_path):

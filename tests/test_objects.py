@@ -261,6 +261,82 @@ def test_import_repairs_small_holes_and_inverted_winding(tmp_path: Path) -> None
         assert model.volume == pytest.approx(0.05**3), path.name
 
 
+def _scan_like(mesh: trimesh.Trimesh, defect: str, seed: int = 0) -> trimesh.Trimesh:
+    """A procedural shape with one defect of the kind scanned meshes arrive with."""
+    rng = np.random.default_rng(seed)
+    v, f = np.asarray(mesh.vertices).copy(), np.asarray(mesh.faces).copy()
+    if defect == "holes":  # three holes of a few triangles each, around three vertices
+        drop = np.zeros(len(f), bool)
+        for i in rng.choice(len(v), 3, replace=False):
+            drop |= np.any(f == i, axis=1)
+        f = f[~drop]
+    elif defect == "crack":  # one vertex not welded: copied 10 um away and used by one of its faces
+        face = int(rng.integers(len(f)))
+        v = np.vstack([v, v[f[face, 0]] + 1e-5])
+        f[face, 0] = len(v) - 1
+    elif defect == "duplicates_and_degenerate":
+        f = np.vstack([f, f[rng.choice(len(f), 5, replace=False)], [[f[0, 0], f[0, 0], f[0, 1]]]])
+    elif defect == "flipped":  # a tenth of the faces wound the other way
+        flip = rng.choice(len(f), len(f) // 10, replace=False)
+        f[flip] = f[flip][:, ::-1]
+    elif defect == "nonmanifold":  # a 0.3 mm flap on one edge: three faces share it
+        a, b, c = f[0]
+        normal = np.cross(v[b] - v[a], v[c] - v[a])
+        v = np.vstack([v, (v[a] + v[b] + v[c]) / 3 + 3e-4 * normal / np.linalg.norm(normal)])
+        f = np.vstack([f, [[a, b, len(v) - 1]]])
+    return trimesh.Trimesh(v, f, process=False)
+
+
+@pytest.mark.parametrize("defect", ["holes", "crack", "duplicates_and_degenerate", "flipped", "nonmanifold"])
+@pytest.mark.parametrize("name", ["mug_00", "fruit_00", "torus_00"])
+def test_import_repairs_what_scans_arrive_with_and_keeps_the_surface(tmp_path: Path, name: str, defect: str) -> None:
+    original = get_object(name).mesh
+    path = tmp_path / f"{name}_{defect}.obj"
+    broken = _scan_like(original, defect)
+    assert not (broken.is_watertight and broken.is_winding_consistent) or defect == "duplicates_and_degenerate"
+    broken.export(str(path))
+    model = load_user_mesh(path)
+    assert model.mesh.is_watertight and model.mesh.is_winding_consistent and model.volume > 0
+    assert model.volume == pytest.approx(original.volume, rel=0.01)
+    repair = model.repair
+    assert repair.changed and repair.steps, repair
+    assert repair.tolerance == pytest.approx(max(1e-3, 0.01 * max(original.extents)))
+    if np.isfinite(repair.max_kept_deviation):  # holes were closed: the scan's own surface stayed put
+        assert repair.max_kept_deviation <= repair.tolerance
+    summary = repair.summary()
+    assert summary and ("moved at most" in summary) == np.isfinite(repair.max_kept_deviation)
+    # Independently of the report: the repaired surface lies on the input's but for small patches.
+    pts, _ = trimesh.sample.sample_surface(model.mesh, 2000, seed=3)
+    d = trimesh.proximity.closest_point(broken, pts + (original.center_mass - model.mesh.center_mass))[1]
+    assert np.mean(d > repair.tolerance) <= 0.05 and repair.added_area <= 0.05 * model.mesh.area
+
+
+def test_a_closed_mesh_imports_unchanged_and_says_so(tmp_path: Path) -> None:
+    path = tmp_path / "fruit.obj"
+    get_object("fruit_00").mesh.export(str(path))
+    repair = load_user_mesh(path).repair
+    assert not repair.changed and repair.summary() == "closed and consistently wound: no repair needed"
+    assert (repair.open_edges, repair.nonmanifold_edges) == (0, 0)
+
+
+def test_import_rejects_a_point_cloud_and_a_one_sided_shell(tmp_path: Path) -> None:
+    cloud = tmp_path / "scan_points.ply"
+    trimesh.PointCloud(np.random.default_rng(0).uniform(-0.05, 0.05, (500, 3))).export(str(cloud))
+    with pytest.raises(MeshImportError, match="scan_points.ply.*no triangle faces"):
+        load_user_mesh(cloud)
+    # A bowl as a zero-thickness sheet (the lower half of a sphere): closing it would invent a lid.
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    lower = sphere.faces[np.all(sphere.vertices[sphere.faces][:, :, 2] < 1e-9, axis=1)]
+    shell = tmp_path / "shell.obj"
+    trimesh.Trimesh(sphere.vertices, lower).export(str(shell))
+    with pytest.raises(MeshImportError, match=r"shell.obj.*open \(\d+ boundary edges\).*too large"):
+        load_user_mesh(shell)
+    huge = tmp_path / "room.obj"
+    trimesh.creation.box((10.0, 8.0, 3.0)).export(str(huge))
+    with pytest.raises(MeshImportError, match=r"room.obj.*largest extent is 10 m"):
+        load_user_mesh(huge)
+
+
 def test_import_concatenates_a_multi_mesh_scene(tmp_path: Path) -> None:
     second = [(x + 2, y, z) for x, y, z in _CUBE_V]
     text = ["o first"] + [f"v {x * 0.02} {y * 0.02} {z * 0.02}" for x, y, z in _CUBE_V]
@@ -292,9 +368,10 @@ def test_import_rejects_bad_files_with_clear_messages(tmp_path: Path) -> None:
     rejects(tmp_path / "garbage.ply", "could not be read")
     nan_vertices = [*_CUBE_V[:-1], (1, float("nan"), 1)]
     rejects(_write_obj(tmp_path / "nan.obj", nan_vertices, _CUBE_F, size=0.05), "NaN or infinite")
-    # Bottom and front sides removed: one six-edge hole, which filling small holes cannot close.
+    # Bottom and front sides removed: one six-edge hole, a third of the box: a missing side, not a hole.
     open_box = _CUBE_F[2:4] + _CUBE_F[6:]
-    rejects(_write_obj(tmp_path / "open.obj", _CUBE_V, open_box, size=0.05), r"open \(6 boundary edges\)")
+    rejects(_write_obj(tmp_path / "open.obj", _CUBE_V, open_box, size=0.05),
+            r"open \(6 boundary edges\) and its holes are too large.*3[0-9]% of the surface \(at most 20%\)")
     rejects(_write_obj(tmp_path / "triangle.obj", _CUBE_V[:3], [(1, 2, 3)], size=0.05), "flat")
     square = [(1, 2, 3), (1, 3, 4), (1, 3, 2), (1, 4, 3)]  # both sides of a square: closed but flat
     rejects(_write_obj(tmp_path / "flat.obj", _CUBE_V[:4], square, size=0.05), "flat.*zero volume")

@@ -426,7 +426,7 @@ def run_scripted_loop(judge, corrector, *, config=None, sequencer_period=0.01, t
     sim.AdvanceTo(t_end)
     rctx = ref.GetMyContextFromRoot(ctx)
     outputs = {name: ref.GetOutputPort(name).Eval(rctx) for name in
-               ("refinement.probabilities", "refinement.corrections", "refinement.log")}
+               ("refinement.probabilities", "refinement.corrections", "refinement.log", "refinement.errors")}
     outputs["decision"] = ref.get_decision_output_port().Eval(rctx)
     iterations = iteration_log.FindLog(ctx).data()[0]
     return seq.memory(seq.GetMyContextFromRoot(ctx)), outputs, iterations, target_W
@@ -526,6 +526,27 @@ def test_a_failing_judge_lifts_and_logs_the_error():
     assert [c for _, c, _ in seq.consumed] == [Decision.LIFT]
     (entry,) = out["refinement.log"]
     assert entry["action"] == "lift" and "model exploded" in entry["error"] and np.isnan(entry["y"])
+    (error,) = out["refinement.errors"]
+    assert error == {"component": "judge", "iteration": 0, "time": entry["time"],
+                     "error": "RuntimeError: model exploded"}
+
+
+def test_a_failing_corrector_lifts_and_records_the_error_with_its_iteration():
+    class Broken:
+        def propose(self, *args):
+            raise IndexError("index 7 is out of bounds")  # not only ValueError / RuntimeError are caught
+
+    seq, out, _, _ = run_scripted_loop(RecordingJudge(0.1), Broken(), t_end=0.5)
+    assert [c for _, c, _ in seq.consumed] == [Decision.LIFT]
+    (error,) = out["refinement.errors"]
+    assert error["component"] == "corrector" and error["iteration"] == 0
+    assert error["error"] == "IndexError: index 7 is out of bounds"
+    assert out["refinement.log"][0]["y"] == pytest.approx(0.1)
+
+
+def test_a_working_loop_records_no_errors():
+    _, out, _, _ = run_scripted_loop(RecordingJudge(0.9), ShiftCorrector(), t_end=0.5)
+    assert out["refinement.errors"] == [] and out["refinement.log"][0]["action"] == "lift"
 
 
 def test_refinement_latches_the_cloud_at_rest():

@@ -81,6 +81,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     # The first look: the proposer sees the cloud with the hand parked out of view.
     target_vec = pipeline.proposer.GetOutputPort("target_grasp").Eval(pipeline.proposer.GetMyContextFromRoot(ctx))
     target = HandState.from_vector(target_vec) if np.all(np.isfinite(target_vec)) else None
+    proposer_error = proposer_failure(pipeline.proposer, target)
     if target is not None:
         # Turn the parked hand to the grasp orientation and centre the root chart there (see hand.model).
         station.hand.set_hand_state(pc, HandState(PARK_POSITION_W, target.q, np.zeros(22)))
@@ -133,7 +134,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     if off_table:
         reason = off_table
     elif status.mode == Mode.FAILED:
-        reason = status.failure or (pipeline.proposer.last_error if hasattr(pipeline.proposer, "last_error") else "")
+        reason = ": ".join(r for r in (status.failure, proposer_error) if r)
     elif status.mode != Mode.DONE:
         reason = f"timeout: still in {status.mode.name.lower()} at {ctx.get_time():.1f} s"
     else:
@@ -144,18 +145,27 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
                          target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall,
+                                                "proposer_error": proposer_error,
                                                 **refinement_extras(pipeline, ctx)})
 
 
+def proposer_failure(proposer, target: HandState | None) -> str:
+    """Why `proposer` gave no grasp ("" when it gave one). The proposers still keep this message on the
+    System (`last_error`), not in the Context: read it right after the first look."""
+    return "" if target is not None else str(getattr(proposer, "last_error", "") or "")
+
+
 def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
-    """The closed loop's record: y_k per iteration, the corrections, how many were made."""
+    """The closed loop's record: y_k per iteration, the corrections, how many were made, and the errors of
+    its judge and corrector (`GraspRefinement`'s refinement.errors: component, iteration, time, error)."""
     ref = pipeline.refinement
     if ref is None:
         return {}
     rctx = ref.GetMyContextFromRoot(ctx)
     return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]),
             "probabilities": [float(p) for p in ref.get_probabilities_output_port().Eval(rctx)],
-            "corrections": [list(map(float, c)) for c in ref.get_corrections_output_port().Eval(rctx)]}
+            "corrections": [list(map(float, c)) for c in ref.get_corrections_output_port().Eval(rctx)],
+            "refinement_errors": list(ref.get_errors_output_port().Eval(rctx))}
 
 
 def push_test_reason(simulator: Simulator, station, st_ctx, criteria: SuccessCriteria) -> str:

@@ -30,8 +30,8 @@ from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.diagrams.hardware_station import HardwareGraspStation, MakeHardwareStation
 from adadex_drake.diagrams.pipeline import GraspPipeline
-from adadex_drake.eval.episode import (PARK_POSITION_W, EpisodeResult, draw_cloud, mark_stage, refinement_extras,
-                                       save_replay)
+from adadex_drake.eval.episode import (PARK_POSITION_W, EpisodeResult, draw_cloud, mark_stage, proposer_failure,
+                                       refinement_extras, save_replay)
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
 from adadex_drake.hand.state import HandState
 from adadex_drake.scenario import Scenario
@@ -176,7 +176,7 @@ def run_hardware_episode(scenario: Scenario, *, pipeline: GraspPipeline, meshcat
     if fault:
         reason = fault
     elif status.mode == Mode.FAILED:
-        reason = status.failure or getattr(pipeline.proposer, "last_error", "")
+        reason = ": ".join(r for r in (status.failure, proposer_failure(pipeline.proposer, target)) if r)
     elif status.mode != Mode.DONE:
         reason = f"timeout: still in {status.mode.name.lower()} at {ctx.get_time():.1f} s"
     elif has_truth:

@@ -88,17 +88,23 @@ class EvalObject:
     scale: float = 1.0
 
 
-def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.0) -> list[EvalObject]:
+def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.0,
+                    skipped: list | None = None) -> list[EvalObject]:
     """The objects of `split` ("seen", "unseen_objects", "unseen_categories" or "all"), or those of `objects`.
 
     `objects` (it overrides `split`): comma-separated registry names, mesh files (.obj/.stl/.ply) or folders
-    of mesh files (every supported file in it, sorted). Mesh files are imported (and checked) here; they
-    get split and category "user" and are scaled by `scale` (e.g. 0.001 for millimetres).
+    of mesh files (every supported file in it, sorted). Mesh files are imported (and checked) here, all of
+    them before any trial runs; they get split and category "user" and are scaled by `scale` (e.g. 0.001
+    for millimetres).
+
+    skipped: when a list, a mesh file that cannot be imported is appended to it as {"file", "reason"} and
+      the rest are used (`evaluate` without --strict); when None (strict) its MeshImportError is raised.
 
     Raises:
-      UnknownObjectError, MeshImportError, ValueError: a bad name, file, folder or split.
+      UnknownObjectError, MeshImportError, ValueError: a bad name, file (strict), folder or split; a
+      ValueError too when no object is left.
     """
-    from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, load_user_mesh
+    from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, MeshImportError, load_user_mesh
     from adadex_drake.objects.registry import SPLITS, UnknownObjectError, list_objects
 
     registry = {e.name: e for e in list_objects()}
@@ -127,14 +133,22 @@ def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.
             resolve_object(item)  # raises UnknownObjectError with close names
             raise UnknownObjectError(f"unknown object {item!r}")
         for f in files:
-            model = load_user_mesh(f, scale=scale)  # raises MeshImportError naming the problem
+            try:
+                model = load_user_mesh(f, scale=scale)  # raises MeshImportError naming the problem
+            except MeshImportError as e:
+                if skipped is None:
+                    raise
+                skipped.append({"file": str(f.resolve()), "reason": e.problem})
+                continue
             out.append(EvalObject(model.name, str(f.resolve()), "user", "user", scale))
     keys = [o.key for o in out]
     dup = sorted({k for k in keys if keys.count(k) > 1})
     if dup:
         raise ValueError(f"--objects: several objects are named {', '.join(dup)} (mesh files with the same stem?)")
     if not out:
-        raise ValueError("--objects: no objects given")
+        raise ValueError("--objects: no objects given" if not skipped else
+                         f"--objects: none of the {len(skipped)} mesh file(s) could be imported, e.g. "
+                         f"{skipped[0]['file']}: {skipped[0]['reason']}")
     return out
 
 
@@ -195,9 +209,7 @@ def run_trial(task: TrialTask) -> dict:
 
     t = task.trial
     wall0 = time.perf_counter()
-    rec = {"method": t.method, "split": t.split, "category": t.category, "object": t.object,
-           "object_spec": t.object_spec, "trial": t.index, "seed": t.seed, "success": False, "reason": "",
-           "error": None, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    rec = new_record(t)
     try:
         scenario = _scenario_for(task)
         ctx = dataclasses.replace(task.context, seed=t.seed)
@@ -217,17 +229,32 @@ def run_trial(task: TrialTask) -> dict:
         rec.update(reason=f"error: {type(e).__name__}: {e}", error=traceback.format_exc(limit=8),
                    wall_time=time.perf_counter() - wall0)
         return json_safe(rec)
+    return episode_record(rec, result, scenario, closed_loop=pipeline is not None and pipeline.refinement is not None,
+                          wall0=wall0)
+
+
+def new_record(t: Trial) -> dict:
+    """A trial's record before it runs: its identity, a failure with no reason, no error."""
+    return {"method": t.method, "split": t.split, "category": t.category, "object": t.object,
+            "object_spec": t.object_spec, "trial": t.index, "seed": t.seed, "success": False, "reason": "",
+            "error": None, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+
+
+def episode_record(rec: dict, result, scenario, *, closed_loop: bool, wall0: float) -> dict:
+    """Completes a trial record `rec` (method, object, trial, seed, ...) with an `EpisodeResult`'s outcome,
+    touch, closed-loop record and errors; returns it JSON-safe. `wall0`: perf_counter at the trial's start."""
     threshold = scenario.tactile.contact_threshold
     force = np.asarray(result.tactile_force, dtype=float)
     intensity = np.asarray(result.tactile_intensity, dtype=float)
     touching = force > threshold
     ex = result.extras
-    closed = pipeline is not None and pipeline.refinement is not None
-    iterations = int(ex.get("iterations", 0)) if closed else None
+    iterations = int(ex.get("iterations", 0)) if closed_loop else None
+    rec = dict(rec)
     rec.update(
         success=bool(result.success), reason=result.reason, timeline=[[s, float(tt)] for s, tt in result.timeline],
-        closed_loop=closed, iterations=iterations, triggered=(iterations >= 1) if closed else None,
+        closed_loop=closed_loop, iterations=iterations, triggered=(iterations >= 1) if closed_loop else None,
         probabilities=ex.get("probabilities", []), corrections=ex.get("corrections", []),
+        refinement_errors=ex.get("refinement_errors", []), proposer_error=ex.get("proposer_error", ""),
         tactile_force=force, tactile_intensity=intensity, contact_pads=int(touching.sum()),
         fingers_in_contact=int(touching[:5].sum()),
         mean_intensity=float(intensity[touching].mean()) if touching.any() else 0.0,
@@ -237,6 +264,21 @@ def run_trial(task: TrialTask) -> dict:
         sim_wall_time=ex.get("sim_wall_time"),
         target=result.target.to_vector() if result.target is not None else None)
     return json_safe(rec)
+
+
+def has_error(rec: dict) -> bool:
+    """Whether a trial record holds an error: the trial raised (``error``, counted as a failure), or a part
+    of its closed loop failed (``refinement_errors``: the judge or corrector raised, and the grasp was lifted
+    as it was, so the outcome is not the method's)."""
+    return bool(rec.get("error") or rec.get("refinement_errors"))
+
+
+def error_text(rec: dict) -> str:
+    """One line naming a record's error(s), "" when it has none."""
+    if rec.get("error"):
+        return rec.get("reason") or "error"
+    return "; ".join(f"{e['component']} at iteration {e['iteration']}: {e['error']}"
+                     for e in rec.get("refinement_errors") or [])
 
 
 # ---- the log ----------------------------------------------------------------------------------------
@@ -348,6 +390,7 @@ class EvalConfig:
     ppo_policy: str | None = None
     methods: list = field(default_factory=list)
     objects: list = field(default_factory=list)  # [EvalObject as dict]
+    skipped_objects: list = field(default_factory=list)  # [{"file", "reason"}]: mesh files that did not import
     trials_per_object: int = 10
     command: str = ""
 
@@ -389,6 +432,9 @@ def merged_config(old: dict | None, cfg: EvalConfig) -> dict:
         new["methods"] = list(dict.fromkeys([*old.get("methods", []), *new["methods"]]))
         seen = {o["key"] for o in new["objects"]}
         new["objects"] = [*new["objects"], *[o for o in old.get("objects", []) if o["key"] not in seen]]
+        used = {o["spec"] for o in new["objects"]}
+        skipped = {d["file"]: d for d in [*old.get("skipped_objects", []), *new["skipped_objects"]]}
+        new["skipped_objects"] = [d for f, d in skipped.items() if f not in used]
         new["trials_per_object"] = max(int(old.get("trials_per_object", 0)), int(new["trials_per_object"]))
         new["created"] = old.get("created")
     new.setdefault("created", None)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from adadex_drake.atomic_io import write_bytes_atomic, write_text_atomic
-from adadex_drake.eval.protocol import TrialLog, write_json_atomic
+from adadex_drake.eval.protocol import TrialLog, has_error, write_json_atomic
 
 __all__ = ["PAPER_GAIN", "SPLIT_COLUMNS", "git_revision", "sign_test_p", "summarize", "wilson_interval", "write_report"]
 
@@ -65,7 +65,10 @@ def _rate(recs: list[dict]) -> dict:
     k = sum(1 for r in recs if r.get("success"))
     lo, hi = wilson_interval(k, n)
     return {"n": n, "successes": k, "rate": k / n if n else float("nan"), "lo": lo, "hi": hi,
-            "errors": sum(1 for r in recs if r.get("error"))}
+            # errors: trials recorded with any error (`protocol.has_error`); raised: the trial itself raised
+            # (a failure); refinement_errors: its judge or corrector raised and the grasp was lifted as it was.
+            "errors": sum(1 for r in recs if has_error(r)), "raised": sum(1 for r in recs if r.get("error")),
+            "refinement_errors": sum(1 for r in recs if r.get("refinement_errors"))}
 
 
 def git_revision() -> str:
@@ -268,6 +271,15 @@ def _cell(s: dict | None) -> str:
     return f"{100 * s['rate']:.0f}% [{100 * s['lo']:.0f}, {100 * s['hi']:.0f}] (n={s['n']})"
 
 
+def _skipped_lines(cfg: dict) -> list[str]:
+    """The mesh files `evaluate --objects` could not import, with why (none: no lines)."""
+    skipped = cfg.get("skipped_objects") or []
+    if not skipped:
+        return []
+    return [f"**Objects skipped ({len(skipped)}): the mesh could not be imported**", "",
+            *[f"- `{Path(d['file']).name}`: {d['reason']}" for d in skipped], ""]
+
+
 def _markdown(res: dict, name: str) -> str:
     cfg = res["config"]
     cols = [s for s in SPLIT_COLUMNS if s in PAPER_SPLITS or s in res["splits"]]
@@ -279,6 +291,7 @@ def _markdown(res: dict, name: str) -> str:
              f"{cfg.get('weights') or 'shipped'}",
              f"- git revision {res['git_revision']}; versions "
              + ", ".join(f"{k} {v}" for k, v in res["versions"].items()), "",
+             *_skipped_lines(cfg),
              "Success: lifted >= 80% of the lift height and held without slipping (< 2 cm, < 15 deg in the palm) "
              "for the hold time (`adadex_drake.eval.success`). Cells: rate [Wilson 95% interval] (trials).", "",
              "## Success rate", "",
@@ -290,10 +303,13 @@ def _markdown(res: dict, name: str) -> str:
         ptxt = (f"{paper['row']}: {paper['seen']:.0f} / {paper['unseen_objects']:.0f} / "
                 f"{paper['unseen_categories']:.0f}" if paper else "–")
         lines.append(f"| {m} | " + " | ".join(_cell(res["success"][m].get(s)) for s in cols) + f" | {ptxt} |")
-    errors = {m: res["success"][m]["all"]["errors"] for m in res["methods"] if res["success"][m]["all"]["errors"]}
+    errors = {m: res["success"][m]["all"] for m in res["methods"] if res["success"][m]["all"]["errors"]}
     if errors:
-        lines += ["", "**Trials that raised an error (counted as failures):** "
-                  + ", ".join(f"{m}: {k}" for m, k in errors.items()) + " — see `error` in trials.jsonl."]
+        lines += ["", "**Trials recorded with an error:** "
+                  + ", ".join(f"{m}: {a['errors']} ({a.get('raised', a['errors'])} raised and count as failures, "
+                              f"{a.get('refinement_errors', 0)} with a judge / corrector error, lifted as they were)"
+                              for m, a in errors.items())
+                  + " — see `error` and `refinement_errors` in trials.jsonl; rerun them with `--retry-errors`."]
     gain = res.get("gain_adadexgrasp_over_no_adaptation")
     lines += ["", "## Gain of adadexgrasp over no-adaptation (paired trials)", ""]
     if gain:

@@ -4,19 +4,24 @@ The file's axes are kept (its +z becomes "up" on the table) and its units are ta
 ``scale``; the mesh is then re-centred so the object frame O's origin is its centre of mass. A file
 holding several meshes (a scene) is concatenated into one body.
 
-Repairs: merge duplicate vertices, drop degenerate and duplicate faces, make the winding consistent
-and outward, and fill holes of one triangle or one quad (``trimesh.repair.fill_holes``). Anything
-else is rejected with a `MeshImportError` naming the file and the problem.
+Repairs (`mesh_repair.repair_mesh`, what scans arrive with): weld duplicate vertices, drop degenerate
+and duplicate faces, make the winding consistent and outward, fill small holes, and close the rest and
+remove non-manifold parts with MeshFix, as long as the scanned surface stays within max(1 mm, 1% of the
+object's size) and the patches cover at most 5% of it; `ObjectModel.repair` says what was done. Rejected
+with a `MeshImportError` naming the file and the problem: no faces (a point cloud), non-finite vertices,
+a flat sheet, a size outside `SIZE_RANGE_M` (wrong units), or a mesh that cannot be closed faithfully.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from adadex_drake.objects.mesh_repair import MeshRepairError, repair_mesh
 from adadex_drake.objects.object_model import DEFAULT_FRICTION, DEFAULT_MAX_COLLISION_FACES, ObjectModel
 
 SUPPORTED_EXTENSIONS: tuple[str, ...] = (".obj", ".stl", ".ply")
@@ -66,7 +71,7 @@ def load_user_mesh(
 
     Raises:
         MeshImportError: missing or unreadable file, unsupported extension, no faces, non-finite
-            vertices, a flat or zero-volume mesh, an open mesh that could not be repaired, or a size
+            vertices, a flat or zero-volume mesh, an open mesh that could not be closed faithfully, or a size
             outside `SIZE_RANGE_M` after scaling (the message suggests a ``--scale``).
         ValueError: a non-positive ``scale``, ``mass`` or ``density``.
     """
@@ -86,12 +91,16 @@ def load_user_mesh(
     mesh = trimesh.Trimesh(vertices * float(scale), np.asarray(mesh.faces), process=False)
     _check_size(path, mesh, scale)
     _check_not_flat(path, mesh)
-    mesh = _repair(path, mesh)
+    try:
+        mesh, repair = repair_mesh(mesh)
+    except MeshRepairError as err:
+        raise MeshImportError(
+            path, f"{err}; close it in a mesh editor (e.g. Blender's 3D-print toolbox) and try again") from err
 
     volume = float(mesh.volume)
     if not volume > 0:
         raise MeshImportError(path, f"the repaired mesh encloses no volume ({volume:.3g} m^3)")
-    return ObjectModel.from_mesh(
+    model = ObjectModel.from_mesh(
         mesh,
         name=name if name is not None else _safe_name(path.stem),
         category="user",
@@ -102,6 +111,7 @@ def load_user_mesh(
         seed=0,
         max_collision_faces=max_collision_faces,
     )
+    return dataclasses.replace(model, repair=repair)
 
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:
@@ -151,43 +161,6 @@ def _check_not_flat(path: Path, mesh: trimesh.Trimesh) -> None:
     singular = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
     if len(singular) < 3 or singular[2] <= _FLAT_RATIO * singular[0]:
         raise MeshImportError(path, "the mesh is flat (all vertices lie in one plane), so it has zero volume")
-
-
-def _repair(path: Path, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Cleans the mesh and closes small holes; raises if it is still open afterwards."""
-    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # merges duplicate vertices
-    mesh.update_faces(mesh.nondegenerate_faces())
-    mesh.update_faces(mesh.unique_faces())
-    mesh.remove_unreferenced_vertices()
-    if len(mesh.faces) == 0:
-        raise MeshImportError(path, "every face is degenerate (zero area)")
-    trimesh.repair.fix_normals(mesh)
-    if not mesh.is_watertight:
-        trimesh.repair.fill_holes(mesh)
-        trimesh.repair.fix_normals(mesh)
-    if not mesh.is_watertight:
-        open_edges, shared_edges = _edge_defects(mesh)
-        if open_edges == 0:
-            problem = f"the mesh is non-manifold ({shared_edges} edges are shared by more than two faces)"
-        else:
-            problem = (
-                f"the mesh is open ({open_edges} boundary edges) and filling small holes did not close it"
-            )
-        raise MeshImportError(
-            path, problem + "; close it in a mesh editor (e.g. Blender's 3D-print toolbox) and try again"
-        )
-    if not mesh.is_winding_consistent:
-        raise MeshImportError(path, "the faces' winding cannot be made consistent (non-manifold mesh)")
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
-
-
-def _edge_defects(mesh: trimesh.Trimesh) -> tuple[int, int]:
-    """(boundary edges, edges shared by more than two faces) of a triangle mesh."""
-    edges = np.sort(mesh.edges, axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    return int(np.count_nonzero(counts == 1)), int(np.count_nonzero(counts > 2))
 
 
 def _safe_name(stem: str) -> str:

@@ -23,6 +23,8 @@ from typing import Literal
 import numpy as np
 import trimesh
 
+from adadex_drake.objects.mesh_repair import MeshRepair
+
 SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen_objects", "unseen_categories", "user")
 """Valid values of `ObjectModel.split`: the three evaluation splits of the paper, or a user's object."""
 
@@ -75,6 +77,8 @@ class ObjectModel:
         friction: Coulomb friction coefficient, used as both static and dynamic (see `DEFAULT_FRICTION`).
         seed: Seed the object was generated from (0 for imported meshes).
         max_collision_faces: Default face bound for `write_drake_model`'s decimated collision mesh.
+        repair: For imported meshes, what the importer repaired and how far it moved the surface
+            (`mesh_repair.MeshRepair`); None for the procedural objects.
 
     Equality is identity (``eq=False``): the fields hold arrays, so value comparison is not meaningful.
     """
@@ -89,6 +93,7 @@ class ObjectModel:
     friction: float = DEFAULT_FRICTION
     seed: int = 0
     max_collision_faces: int = DEFAULT_MAX_COLLISION_FACES
+    repair: MeshRepair | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME_PATTERN.match(self.name):

@@ -122,6 +122,7 @@ class RefinementMemory:
     grasps_W: list = field(default_factory=list)  # (29,) commanded grasp (world) of each judged grasp
     returned: bool = False  # the final re-grasp back to the best-judged grasp was commanded
     cloud: tuple | None = None  # latched (xyz_W (N, 3), rgb (N, 3))
+    errors: list = field(default_factory=list)  # one dict per failed step: component, iteration, time, error
 
 
 def prelift_entry(status: SequencerStatus) -> tuple:
@@ -136,6 +137,12 @@ def _decision_vector(code: Decision, s_new_W: np.ndarray | None = None) -> np.nd
     if s_new_W is not None:
         d[1:] = s_new_W
     return d
+
+
+def _error_entry(component: str, iteration: int, time: float, error: str) -> dict:
+    """One record of `refinement.errors`: which part failed ("judge", "corrector", "cloud"), at which
+    iteration k and simulated time (s), and the error text."""
+    return {"component": component, "iteration": int(iteration), "time": float(time), "error": error}
 
 
 def _as_state(s) -> HandState:
@@ -161,6 +168,9 @@ class GraspRefinement(VisuoTactileInputs):
       refinement.log: AbstractValue list of dicts, one per judgement: time, iteration k, y, action ("lift" |
         "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W / correction (re-grasps) or error (a failed judgement or
         correction, which lifts: the loop falls back to the open-loop grasp rather than stopping).
+      refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
+        ("judge", "corrector", or "cloud" when no cloud could be latched at rest), iteration k, time (s),
+        error text. The episode copies them into the trial record: an error is never only a "lift".
     """
 
     def __init__(self, classifier, adapter, config: RefinementConfig | None = None, *,
@@ -179,7 +189,6 @@ class GraspRefinement(VisuoTactileInputs):
         self.judge = as_judge(classifier)
         self.corrector = as_corrector(adapter, seed=self.config.seed,
                                       correction_target=self.config.correction_target)
-        self.last_error = ""
         self._mode = self.DeclareVectorInputPort("sequencer.mode", 1)
         self._status = self.DeclareAbstractInputPort("sequencer.status", AbstractValue.Make(SequencerStatus()))
         self._decision_index = self.DeclareDiscreteState(_decision_vector(Decision.WAIT))
@@ -198,6 +207,9 @@ class GraspRefinement(VisuoTactileInputs):
         self._log_out = self.DeclareAbstractOutputPort(
             "refinement.log", lambda: AbstractValue.Make([]),
             lambda context, out: out.set_value(copy.deepcopy(self._memory(context).log)), memory_only)
+        self._errors_out = self.DeclareAbstractOutputPort(
+            "refinement.errors", lambda: AbstractValue.Make([]),
+            lambda context, out: out.set_value(copy.deepcopy(self._memory(context).errors)), memory_only)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.config.period, 0.0, self._update)
 
     # ---- port getters -------------------------------------------------------------------------------
@@ -222,6 +234,9 @@ class GraspRefinement(VisuoTactileInputs):
     def get_log_output_port(self):
         return self._log_out
 
+    def get_errors_output_port(self):
+        return self._errors_out
+
     # ---- update -------------------------------------------------------------------------------------
     def _memory(self, context) -> RefinementMemory:
         return context.get_abstract_state(self._memory_index).get_value()
@@ -234,7 +249,9 @@ class GraspRefinement(VisuoTactileInputs):
             try:
                 memory.cloud = self.read_object_cloud(context)
             except ValueError as e:  # tried again at the pre-lift moment, with the cloud then
-                self.last_error = f"GraspRefinement: no object cloud to latch: {e}"
+                if not any(err["component"] == "cloud" for err in memory.errors):
+                    memory.errors.append(_error_entry("cloud", memory.iteration, context.get_time(),
+                                                      f"no object cloud to latch at rest: {e}"))
         if mode == Mode.PRE_LIFT:
             if not self._status.HasValue(context):
                 raise RuntimeError("GraspRefinement: input port sequencer.status is not connected")
@@ -256,11 +273,11 @@ class GraspRefinement(VisuoTactileInputs):
         entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan")}
         memory.log.append(entry)
 
-        def lift(reason: str, error: str = "") -> np.ndarray:
+        def lift(reason: str, component: str = "", error: Exception | None = None) -> np.ndarray:
             entry.update(action="lift", reason=reason)
-            if error:
-                entry["error"] = error
-                self.last_error = f"GraspRefinement: {error}"
+            if error is not None:
+                entry["error"] = f"{component}: {type(error).__name__}: {error}"
+                memory.errors.append(_error_entry(component, k, entry["time"], f"{type(error).__name__}: {error}"))
             return _decision_vector(Decision.LIFT)
 
         try:
@@ -269,8 +286,8 @@ class GraspRefinement(VisuoTactileInputs):
             y = float(self.judge.probability(obs.p_vt, obs.hand_cloud, obs.state))
             if not 0.0 <= y <= 1.0:
                 raise ValueError(f"the judge returned {y}, not a probability")
-        except (ValueError, RuntimeError) as e:
-            return lift("cannot judge the grasp: lifting it as it is", f"judge: {e}")
+        except Exception as e:  # any fault of the judge: recorded in refinement.errors, and the grasp lifted
+            return lift("cannot judge the grasp: lifting it as it is", "judge", e)
         entry["y"] = y
         memory.probabilities.append(y)
         if memory.returned:
@@ -293,8 +310,8 @@ class GraspRefinement(VisuoTactileInputs):
             new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C))
             new_W = state_from_C(new_C, obs.p_WC).to_vector()
             delta = target_C.correction_to(new_C)
-        except (ValueError, RuntimeError) as e:
-            return lift("cannot correct the grasp: lifting it as it is", f"corrector: {e}")
+        except Exception as e:  # likewise for the corrector
+            return lift("cannot correct the grasp: lifting it as it is", "corrector", e)
         assert delta.shape == (CORRECTION_DIM,)
         memory.corrections.append(delta)
         memory.iteration = k + 1
