@@ -106,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
                                           max_sim_time=args.max_sim_time)
         else:
             pipeline = MakeGraspPipeline(scenario, meshcat, proposer=parts.proposer, refinement=parts.refinement)
+            repair = pipeline.station.object_model.repair
+            if repair is not None and repair.changed:  # an imported mesh: say what the importer did to it
+                print(f"mesh repaired: {repair.summary()}")
             print(f"method {args.method}")
             result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test,
                                  pipeline=pipeline, max_sim_time=args.max_sim_time)
