@@ -53,6 +53,7 @@ from adadex_drake.hand.torch_kinematics import STATE_DIM, TorchHandKinematics
 
 __all__ = [
     "GraspEnergy",
+    "anneal",
     "wrench_residual",
     "GraspSynthesizer",
     "ObjectSDF",
@@ -418,14 +419,20 @@ class GraspEnergy:
 
     Args:
       kinematics: the hand's `TorchHandKinematics`.
-      sdf: the object's `ObjectSDF`.
+      sdf: the object's `ObjectSDF` (or anything with its `query` and `resolution`, e.g. a `CloudSDF`).
       config: weights and the table clearance.
       object_points: (N, 3) tensor of object surface points in O, or None.
       table_z: table plane height in O (m), or None for no table.
+      pad_targets: (6, 3) tensor, for fitting to a contact map (`planning.contact_fit`): where each contact
+        pad's frame should be (its region's centroid); adds the terms "map" (sum over the contact pads of
+        |p_pad - target|, m, weight `w_map`) and "free" (sum over the other pads of relu(free_clearance -
+        gap), m, weight `w_free`). None: neither term (the synthesizer).
     """
 
     def __init__(self, kinematics: TorchHandKinematics, sdf: ObjectSDF, config: SynthesisConfig,
-                 object_points: Optional[torch.Tensor] = None, table_z: Optional[float] = None):
+                 object_points: Optional[torch.Tensor] = None, table_z: Optional[float] = None, *,
+                 pad_targets: Optional[torch.Tensor] = None, w_map: float = 0.0, w_free: float = 0.0,
+                 free_clearance: float = 0.0):
         self.kin = kinematics
         self.sdf = sdf
         self.cfg = config
@@ -443,6 +450,8 @@ class GraspEnergy:
         self._pad_sph, self._pad_valid = kinematics.pad_sphere_table()
         self._cull = math.sqrt(3.0) * sdf.resolution
         self.weights = torch.as_tensor([getattr(config, f"w_{name}") for name in TERM_NAMES], dtype=dtype)
+        self.pad_targets = pad_targets
+        self.w_map, self.w_free, self.free_clearance = float(w_map), float(w_free), float(free_clearance)
 
     def __call__(self, state: torch.Tensor, contact_mask: torch.Tensor
                  ) -> Tuple[torch.Tensor, Dict[str, torch.Tensor], torch.Tensor]:
@@ -454,7 +463,7 @@ class GraspEnergy:
         """
         kin = self.kin
         poses = kin.link_poses(state)
-        _, pad_n = kin.pad_poses(state, poses=poses)
+        pad_p, pad_n = kin.pad_poses(state, poses=poses)
         centres, radii, _ = kin.collision_spheres(state, poses=poses)
         B, S = centres.shape[0], centres.shape[1]
         d_sph, n_sph = self.sdf.query(centres)  # (B, S), (B, S, 3)
@@ -516,7 +525,73 @@ class GraspEnergy:
             terms["table"] = torch.zeros(B, dtype=state.dtype)
         stacked = torch.stack([terms[name] for name in TERM_NAMES], dim=-1)
         energy = stacked @ self.weights
+        if self.pad_targets is not None:
+            terms["map"] = ((pad_p - self.pad_targets).norm(dim=-1) * m).sum(-1)
+            terms["free"] = (torch.relu(self.free_clearance - d_pad) * (1.0 - m)).sum(-1)
+            energy = energy + self.w_map * terms["map"] + self.w_free * terms["free"]
         return energy, terms, height
+
+
+# ------------------------------------------------------------------------------------------------------
+# The optimiser
+# ------------------------------------------------------------------------------------------------------
+def anneal(state: torch.Tensor, energy_fn, cfg, spec: HandSpec, gen: torch.Generator, *,
+           keep_above_table: bool = False) -> Tuple[torch.Tensor, np.ndarray]:
+    """Annealed, noisy, RMSProp-scaled gradient descent with a Metropolis accept per candidate.
+
+    Args:
+      state: (B, 29) initial hand states.
+      energy_fn: state (B, 29) -> (energy (B,), terms, lowest height above the table (B,)), differentiable.
+      cfg: the step schedule: num_steps, step_size, step_size_final, rotation_step_scale, joint_step_scale,
+        rmsprop_decay, noise_scale, temperature, temperature_final (`SynthesisConfig`'s fields).
+      spec: the hand, whose joint limits clamp every proposal.
+      gen: the generator of the noise and the Metropolis draws.
+      keep_above_table: never accept a state whose hand dips below the table plane (height < 0).
+    Returns:
+      (final states (B, 29), mean energy per step (num_steps,)).
+    """
+    dtype = state.dtype
+    num = state.shape[0]
+    lower = torch.as_tensor(spec.lower_limits(), dtype=dtype)
+    upper = torch.as_tensor(spec.upper_limits(), dtype=dtype)
+    scale = torch.cat([torch.ones(3), torch.full((4,), cfg.rotation_step_scale),
+                       torch.full((NUM_JOINTS,), cfg.joint_step_scale)]).to(dtype)
+
+    def evaluate(s: torch.Tensor):
+        s = s.detach().requires_grad_(True)
+        e, _, height = energy_fn(s)
+        (grad,) = torch.autograd.grad(e.sum(), s)
+        return e.detach(), grad, height.detach()
+
+    energy, grad, _ = evaluate(state)
+    ms = grad * grad
+    steps = int(cfg.num_steps)
+    history = np.zeros(steps)
+    decay = (cfg.step_size_final / cfg.step_size) ** (1.0 / max(steps - 1, 1))
+    cool = (cfg.temperature_final / cfg.temperature) ** (1.0 / max(steps - 1, 1))
+    for t in range(steps):
+        step = cfg.step_size * decay**t
+        temperature = cfg.temperature * cool**t
+        ms = cfg.rmsprop_decay * ms + (1.0 - cfg.rmsprop_decay) * grad * grad
+        # RMSProp direction, clipped so a sudden gradient spike cannot throw a candidate away.
+        direction = (grad / (ms.sqrt() + 1e-8)).clamp(-3.0, 3.0)
+        noise = torch.randn(state.shape, generator=gen, dtype=dtype)
+        proposal = state - step * scale * (direction + cfg.noise_scale * noise)
+        proposal = torch.cat([proposal[:, :3],
+                              proposal[:, 3:7] / proposal[:, 3:7].norm(dim=1, keepdim=True).clamp_min(1e-9),
+                              torch.minimum(torch.maximum(proposal[:, 7:], lower), upper)], dim=1)
+        e_new, g_new, h_new = evaluate(proposal)
+        u = torch.rand(num, generator=gen, dtype=dtype)
+        accept = (e_new <= energy) | (u < torch.exp((energy - e_new) / temperature))
+        if keep_above_table:
+            accept &= h_new >= 0.0  # hard filter: never accept a hand below the table plane
+        accept &= torch.isfinite(e_new)
+        a = accept[:, None]
+        state = torch.where(a, proposal, state)
+        grad = torch.where(a, g_new, grad)
+        energy = torch.where(accept, e_new, energy)
+        history[t] = float(energy.mean())
+    return state, history
 
 
 # ------------------------------------------------------------------------------------------------------
@@ -690,46 +765,8 @@ class GraspSynthesizer:
         state = torch.as_tensor(self._initial_states(mesh, num, gen, table_z, mask[:, _PALM_PAD].numpy()),
                                 dtype=self.dtype)
 
-        lower = torch.as_tensor(self._lower, dtype=self.dtype)
-        upper = torch.as_tensor(self._upper, dtype=self.dtype)
-        scale = torch.cat([torch.ones(3), torch.full((4,), cfg.rotation_step_scale),
-                           torch.full((NUM_JOINTS,), cfg.joint_step_scale)]).to(self.dtype)
-
-        def evaluate(s: torch.Tensor):
-            s = s.detach().requires_grad_(True)
-            e, _, height = energy_fn(s, mask)
-            (grad,) = torch.autograd.grad(e.sum(), s)
-            return e.detach(), grad, height.detach()
-
-        energy, grad, _ = evaluate(state)
-        ms = grad * grad
-        steps = int(cfg.num_steps)
-        history = np.zeros(steps)
-        decay = (cfg.step_size_final / cfg.step_size) ** (1.0 / max(steps - 1, 1))
-        cool = (cfg.temperature_final / cfg.temperature) ** (1.0 / max(steps - 1, 1))
-        for t in range(steps):
-            step = cfg.step_size * decay**t
-            temperature = cfg.temperature * cool**t
-            ms = cfg.rmsprop_decay * ms + (1.0 - cfg.rmsprop_decay) * grad * grad
-            # RMSProp direction, clipped so a sudden gradient spike cannot throw a candidate away.
-            direction = (grad / (ms.sqrt() + 1e-8)).clamp(-3.0, 3.0)
-            noise = torch.randn(state.shape, generator=gen, dtype=self.dtype)
-            proposal = state - step * scale * (direction + cfg.noise_scale * noise)
-            proposal = torch.cat([proposal[:, :3],
-                                  proposal[:, 3:7] / proposal[:, 3:7].norm(dim=1, keepdim=True).clamp_min(1e-9),
-                                  torch.minimum(torch.maximum(proposal[:, 7:], lower), upper)], dim=1)
-            e_new, g_new, h_new = evaluate(proposal)
-            u = torch.rand(num, generator=gen, dtype=self.dtype)
-            accept = (e_new <= energy) | (u < torch.exp((energy - e_new) / temperature))
-            if table_z is not None:
-                accept &= h_new >= 0.0  # hard filter: never accept a hand below the table plane
-            accept &= torch.isfinite(e_new)
-            a = accept[:, None]
-            state = torch.where(a, proposal, state)
-            grad = torch.where(a, g_new, grad)
-            energy = torch.where(accept, e_new, energy)
-            history[t] = float(energy.mean())
-
+        state, history = anneal(state, lambda s: energy_fn(s, mask), cfg, self.kin.spec, gen,
+                                keep_above_table=table_z is not None)
         return self._result(state, mask, energy_fn, sdf, obj_pts, table_z, history, int(seed), t_start)
 
     def _result(self, state, mask, energy_fn, sdf, obj_pts, table_z, history, seed, t_start) -> SynthesisResult:

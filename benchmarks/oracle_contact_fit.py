@@ -1,0 +1,186 @@
+"""The decoder's oracle test: the hand fitted to a *measured* contact map, executed, against the heuristic.
+
+Before any contact-map model is trained, the decoder (`planning.contact_fit.ContactMapFitter`) must turn a
+good map into a grasp that lifts. For every scene (object, placement) of the chosen objects:
+
+1. the data engine's executor observes the object at rest (`data.executor.AttemptExecutor`);
+2. the heuristic proposer's grasp is executed (the reference);
+3. grasps synthesized on the true mesh (as the data engine does) are executed; each that lifts gives a
+   measured contact map on the camera cloud (`AttemptRecord.contact_map`);
+4. for each such map the fitter, seeing only the cloud and the map, fits the hand from two starts and the
+   best-energy grasp is executed: "perturbed" (the successful grasp perturbed by the data engine's
+   perturbation noise, 3 cm / 0.3 rad / 0.3 rad) and "cold" (the heuristic grasp, which knows nothing of
+   the map's grasp).
+
+It prints the lift rate of each, on the scenes where a map exists, and writes the rows as JSON lines
+(resumable: finished scenes are skipped). Point contact, the collection stage timings.
+
+    python benchmarks/oracle_contact_fit.py --split unseen_objects --placements 2 --seed 0 --out results/oracle.jsonl
+
+Choose settings on other seeds than the evaluation's (the evaluation's trial seeds derive from --seed 0;
+this script's scene seeds from its own --seed via `data.collector.shard_seed`).
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int) -> dict:
+    import torch
+
+    from adadex_drake.data.collector import collection_sequencer, shard_seed
+    from adadex_drake.data.candidates import PerturbationConfig, perturb, states_to_world
+    from adadex_drake.data.executor import AttemptExecutor, Unreachable
+    from adadex_drake.data.synthesis import GraspSynthesizer
+    from adadex_drake.hand.state import HandState
+    from adadex_drake.planning.contact_fit import ContactMapFitter
+    from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+    from adadex_drake.scenario import load_scenario
+
+    torch.set_num_threads(1)
+    s_seed = shard_seed(seed, object_name, placement)
+    scenario = load_scenario(data="contact: point\n")
+    scenario.object = object_name
+    scenario.seed = s_seed
+    scenario.point_cloud.seed = s_seed % (2**31)
+    scenario.sequencer = collection_sequencer()
+    scenario.validate()
+    rng = np.random.default_rng(s_seed)
+    ex = AttemptExecutor(scenario)
+    obs = ex.observe(rng)
+    X_WC = obs.X_WC
+    row = {"object": object_name, "placement": placement, "scene_seed": s_seed, "heuristic": None,
+           "maps": [], "errors": []}
+
+    def execute(target_W: HandState):
+        try:
+            return ex.run(target_W)
+        except Unreachable as e:
+            row["errors"].append(f"unreachable: {e}")
+            return None
+
+    heuristic_W = None
+    try:
+        heuristic_W = HeuristicGraspProposer(table_top_z=scenario.table.top_z).propose(obs.xyz_W)
+        rec = execute(heuristic_W)
+        row["heuristic"] = bool(rec is not None and rec.success)
+    except GraspProposalError as e:
+        row["heuristic"] = False
+        row["errors"].append(f"heuristic: {e}")
+    model = ex.station.object_model
+    synth = GraspSynthesizer().synthesize(model.mesh, synth_pool, seed=int(rng.integers(2**31)),
+                                          table_z=model.bottom_z)
+    ok = (synth.penetration <= 0.005) & (synth.contact_distance <= 0.012)
+    order = [i for i in np.argsort(synth.energy) if ok[i]][:synth_run]
+    successes = []
+    for g in states_to_world(synth.states[order], obs.X_WO):
+        rec = execute(g)
+        if rec is not None and rec.success:
+            successes.append(rec)
+    fitter = ContactMapFitter()
+    table_z_C = scenario.table.top_z - float(obs.p_WC[2])
+    for rec in successes[:maps]:
+        cloud_C, labels = rec.object_cloud[:, :3], rec.contact_map
+        target_C = HandState.from_vector(rec.target)
+        entry = {"pads": [int(k) for k in np.unique(labels) if k > 0], "source_success": True}
+        starts = {"perturbed": perturb(target_C, rng, PerturbationConfig())}
+        if heuristic_W is not None:
+            starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
+        for name, start_C in starts.items():
+            t0 = time.perf_counter()
+            try:
+                fit = fitter.fit(cloud_C, labels, start_C.to_vector()[None], table_z=table_z_C,
+                                 seed=int(rng.integers(2**31)))
+            except ValueError as e:
+                entry[name] = None
+                row["errors"].append(f"fit {name}: {e}")
+                continue
+            fit_time = time.perf_counter() - t0
+            best_C = HandState.from_vector(fit.states[0])
+            out = execute(HandState(best_C.p + obs.p_WC, best_C.q, best_C.j))
+            entry[name] = bool(out is not None and out.success)
+            entry[f"{name}_fit_s"] = fit_time
+            entry[f"{name}_map_m"] = float(fit.terms["map"][0]) / max(1, int(fit.pads.sum()))
+            entry[f"{name}_start_pos_err_m"] = float(np.linalg.norm(start_C.p - target_C.p))
+            entry[f"{name}_fit_pos_err_m"] = float(np.linalg.norm(best_C.p - target_C.p))
+        row["maps"].append(entry)
+    row["synthesized_run"] = len(order)
+    row["synthesized_lifted"] = len(successes)
+    return row
+
+
+def _task(args):
+    return run_scene(*args)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--split", default="unseen_objects")
+    p.add_argument("--objects", help="comma-separated registry names (overrides --split)")
+    p.add_argument("--placements", type=int, default=2, help="scenes per object")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--synth-pool", type=int, default=24)
+    p.add_argument("--synth-run", type=int, default=6, help="synthesized grasps executed per scene")
+    p.add_argument("--maps", type=int, default=2, help="measured maps fitted per scene at most")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", type=Path, required=True, help="JSON lines, one per scene (resumed)")
+    args = p.parse_args(argv)
+    from adadex_drake.objects.registry import list_objects
+    objects = args.objects.split(",") if args.objects else [e.name for e in list_objects(args.split)]
+    done = set()
+    if args.out.exists():
+        for line in args.out.read_text().splitlines():
+            try:
+                r = json.loads(line)
+                done.add((r["object"], r["placement"]))
+            except (json.JSONDecodeError, KeyError):
+                continue
+    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps) for k in range(args.placements)
+             for o in objects if (o, k) not in done]
+    print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.workers > 1:
+        from adadex_drake.process_pool import run_in_worker_processes
+        results = run_in_worker_processes(_task, tasks, workers=args.workers, tasks_per_worker=4)
+    else:
+        results = (_task(t) for t in tasks)
+    with open(args.out, "a") as f:
+        for row in results:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+            fits = [(m.get("perturbed"), m.get("cold")) for m in row["maps"]]
+            print(f"{row['object']} #{row['placement']}: heuristic {row['heuristic']}, "
+                  f"{row['synthesized_lifted']}/{row['synthesized_run']} synthesized lifted, fits {fits}",
+                  file=sys.stderr)
+    summarize(args.out)
+    return 0
+
+
+def summarize(path: Path) -> None:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    with_map = [r for r in rows if r["maps"]]
+    print(f"{len(rows)} scenes, {len(with_map)} with a measured map")
+    if not with_map:
+        return
+    h = np.mean([bool(r["heuristic"]) for r in with_map])
+    print(f"heuristic on those scenes: {100 * h:.0f}% ({len(with_map)} scenes); on all: "
+          f"{100 * np.mean([bool(r['heuristic']) for r in rows]):.0f}% ({len(rows)})")
+    for start in ("perturbed", "cold"):
+        fits = [m[start] for r in with_map for m in r["maps"] if m.get(start) is not None]
+        per_scene = [np.mean([m[start] for m in r["maps"] if m.get(start) is not None])
+                     for r in with_map if any(m.get(start) is not None for m in r["maps"])]
+        if fits:
+            t = [m[f"{start}_fit_s"] for r in with_map for m in r["maps"] if f"{start}_fit_s" in m]
+            print(f"fitted to the measured map, {start} start: {100 * np.mean(fits):.0f}% of {len(fits)} fits; "
+                  f"per scene {100 * np.mean(per_scene):.0f}%; fit {np.mean(t):.2f} s")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
