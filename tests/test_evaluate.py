@@ -368,6 +368,37 @@ def test_a_raising_judge_is_in_the_trial_record_and_the_reports_error_count(tmp_
     assert "adadexgrasp: 1 (0 raised and count as failures, 1 with a judge / corrector error" in md
 
 
+def test_why_the_proposer_gave_no_grasp_is_in_the_reason_and_the_record():
+    import time
+
+    from pydrake.common.value import AbstractValue
+    from pydrake.perception import PointCloud
+    from pydrake.systems.framework import LeafSystem
+
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.episode import run_episode
+    from adadex_drake.eval.protocol import Trial, episode_record, new_record
+
+    class BrokenProposer(LeafSystem):
+        """Reads the cloud, proposes nothing (NaN), and says why, as the learned proposers do."""
+
+        def __init__(self):
+            super().__init__()
+            self.last_error = "GraspPoseGeneratorSystem: the pose generator returned non-finite grasps"
+            self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
+            self.DeclareVectorOutputPort("target_grasp", 29, lambda context, out: out.SetFromVector(np.full(29, np.nan)))
+
+    trial = Trial("adadexgrasp", "seen", "box", "box_00", "box_00", 1.0, 0, trial_seed(0, "box_00", 0))
+    scenario = _scenario_for(TrialTask(trial, "contact: point\n", MethodContext()))
+    pipeline = MakeGraspPipeline(scenario, proposer=BrokenProposer())
+    result = run_episode(scenario, pipeline=pipeline, max_sim_time=2.0, log=lambda *a: None)
+    assert not result.success and result.sim_time < 0.5
+    assert result.reason == ("planning: no grasp target (the proposer found none): "
+                             "GraspPoseGeneratorSystem: the pose generator returned non-finite grasps")
+    rec = episode_record(new_record(trial), result, scenario, closed_loop=False, wall0=time.perf_counter())
+    assert rec["proposer_error"].endswith("non-finite grasps") and rec["target"] is None
+
+
 # ---- a tiny real evaluation through the CLI -------------------------------------------------------
 def _cli(*args, timeout=1800):  # a hang guard, not a time limit
     return subprocess.run([sys.executable, "-m", "adadex_drake.evaluate", *args], capture_output=True, text=True,
