@@ -672,3 +672,33 @@ def test_learned_proposer_plugs_into_the_pipeline():
     assert_valid_state(s)
     xyz, _ = point_cloud_to_numpy(pipeline.station.GetOutputPort("object.point_cloud").Eval(st))
     assert len(xyz) > 100 and proposer.last_error == ""
+
+
+def test_abstract_state_clones_are_independent_and_share_only_what_never_changes():
+    """Drake deep-copies the refinement's and the sequencer's memory at every update; the copies share the
+    immutable parts (HandStates, the latched cloud, appended entries) and nothing that an update changes."""
+    import copy
+
+    from adadex_drake.systems.grasp_refinement import RefinementMemory, _SharedCloud
+    from adadex_drake.systems.grasp_sequencer import SequencerStatus, _Memory
+    s = measured_state()
+    assert copy.deepcopy(s) is s and not s.j.flags.writeable  # immutable, so shared
+    with pytest.raises(ValueError):
+        s.j[0] = 1.0
+    status = SequencerStatus(timeline=[("reach", 0.0)], target=s)
+    memory = _Memory(status=status, queue=[])
+    clone = copy.deepcopy(memory)
+    clone.status.timeline.append(("approach", 1.0))
+    clone.status.regrasps = 3
+    clone.queue.append("segment")
+    assert status.timeline == [("reach", 0.0)] and status.regrasps == 0 and memory.queue == []
+    assert clone.status.target is s
+    xyz, rgb = box_cloud()
+    mem = RefinementMemory(probabilities=[0.2], log=[{"y": 0.2}], cloud=_SharedCloud((xyz, rgb)))
+    twin = copy.deepcopy(mem)
+    twin.probabilities.append(0.9)
+    twin.log.append({"y": 0.9})
+    twin.iteration = 1
+    assert mem.probabilities == [0.2] and len(mem.log) == 1 and mem.iteration == 0
+    assert twin.cloud is mem.cloud and not mem.cloud[0].flags.writeable
+    np.testing.assert_array_equal(mem.cloud[0], xyz)

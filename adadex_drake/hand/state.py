@@ -77,16 +77,25 @@ class HandState:
     j: np.ndarray
 
     def __post_init__(self):
-        p = np.asarray(self.p, dtype=float).reshape(-1)
+        # Copies, then read-only: a HandState never changes, so the systems' abstract states that hold one
+        # (Drake clones them with copy.deepcopy at every unrestricted update) can share it (`__deepcopy__`).
+        p = np.array(self.p, dtype=float).reshape(-1)
         q = np.asarray(self.q, dtype=float).reshape(-1)
-        j = np.asarray(self.j, dtype=float).reshape(-1)
+        j = np.array(self.j, dtype=float).reshape(-1)
         if p.shape != (3,) or q.shape != (4,) or j.shape != (NUM_JOINTS,):
             raise ValueError(f"HandState needs p (3), q (4), j ({NUM_JOINTS}); got {p.shape}, {q.shape}, {j.shape}")
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.all(np.isfinite(j))):
             raise ValueError("HandState has non-finite entries")
-        object.__setattr__(self, "p", p)
-        object.__setattr__(self, "q", quat_normalize(q))
-        object.__setattr__(self, "j", j)
+        q = quat_normalize(q)
+        for name, value in (("p", p), ("q", q), ("j", j)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    def __copy__(self) -> "HandState":
+        return self
+
+    def __deepcopy__(self, memo) -> "HandState":
+        return self  # immutable: sharing is copying
 
     # ---- vector form -------------------------------------------------------------------------------
     @classmethod

@@ -38,6 +38,7 @@ pre-lift; the decision's s_new is converted back to the world frame.
 # No `from __future__ import annotations` here: yaml_load_typed reads RefinementConfig's field types at
 # run time and does not resolve string annotations.
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -123,6 +124,26 @@ class RefinementMemory:
     returned: bool = False  # the final re-grasp back to the best-judged grasp was commanded
     cloud: tuple | None = None  # latched (xyz_W (N, 3), rgb (N, 3))
     errors: list = field(default_factory=list)  # one dict per failed step: component, iteration, time, error
+
+    def __deepcopy__(self, memo):
+        # Drake clones the abstract state at every update (100 Hz). An entry, once appended, is never changed
+        # (each update appends new ones to its own copy), so new lists that share the entries are a deep copy.
+        return dataclasses.replace(self, probabilities=list(self.probabilities), corrections=list(self.corrections),
+                                   log=list(self.log), grasps_W=list(self.grasps_W), errors=list(self.errors))
+
+
+class _SharedCloud(tuple):
+    """(xyz_W (N, 3), rgb (N, 3)) latched at rest, read-only: the memory's clones (Drake deep-copies the
+    abstract state at every update, 100 times a second) share it instead of copying 1024 x 6 floats."""
+
+    def __new__(cls, cloud):
+        arrays = tuple(np.array(a) for a in cloud)
+        for a in arrays:
+            a.setflags(write=False)
+        return super().__new__(cls, arrays)
+
+    def __deepcopy__(self, memo):
+        return self
 
 
 def prelift_entry(status: SequencerStatus) -> tuple:
@@ -247,7 +268,7 @@ class GraspRefinement(VisuoTactileInputs):
         mode = Mode(int(round(self._mode.Eval(context)[0])))
         if self.config.latch_cloud and memory.cloud is None and mode == Mode.IDLE:
             try:
-                memory.cloud = self.read_object_cloud(context)
+                memory.cloud = _SharedCloud(self.read_object_cloud(context))
             except ValueError as e:  # tried again at the pre-lift moment, with the cloud then
                 if not any(err["component"] == "cloud" for err in memory.errors):
                     memory.errors.append(_error_entry("cloud", memory.iteration, context.get_time(),

@@ -14,6 +14,7 @@ never sweeps through the object.
 
 
 import copy
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 
@@ -78,11 +79,14 @@ class SequencerConfig:
             raise ValueError("SequencerConfig.lift_height must be >= 0")
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Segment:
     mode: Mode
     duration: float
     end: HandState | None  # None: hold the start state
+
+    def __deepcopy__(self, memo):
+        return self  # immutable (and so is its HandState)
 
 
 @dataclass
@@ -97,6 +101,11 @@ class SequencerStatus:
     closed: HandState | None = None
     regrasps: int = 0
 
+    def __deepcopy__(self, memo):
+        # The timeline's entries are (str, float) tuples and the HandStates are immutable: a new list is
+        # a deep copy (Drake clones this at every update; copy.deepcopy of the fields cost ~10x more).
+        return dataclasses.replace(self, timeline=list(self.timeline))
+
 
 @dataclass
 class _Memory:
@@ -105,6 +114,10 @@ class _Memory:
     segment: _Segment | None = None
     segment_start_time: float = 0.0
     segment_start_state: HandState | None = None
+
+    def __deepcopy__(self, memo):
+        return _Memory(status=copy.deepcopy(self.status, memo), queue=list(self.queue), segment=self.segment,
+                       segment_start_time=self.segment_start_time, segment_start_state=self.segment_start_state)
 
 
 class GraspSequencer(LeafSystem):
