@@ -6,11 +6,12 @@ good map into a grasp that lifts. For every scene (object, placement) of the cho
 1. the data engine's executor observes the object at rest (`data.executor.AttemptExecutor`);
 2. the heuristic proposer's grasp is executed (the reference);
 3. grasps synthesized on the true mesh (as the data engine does) are executed; each that lifts gives a
-   measured contact map on the camera cloud (`AttemptRecord.contact_map`);
-4. for each such map the fitter, seeing only the cloud and the map, fits the hand from two starts and the
-   best-energy grasp is executed: "perturbed" (the successful grasp perturbed by the data engine's
-   perturbation noise, 3 cm / 0.3 rad / 0.3 rad) and "cold" (the heuristic grasp, which knows nothing of
-   the map's grasp).
+   measured contact map on the camera cloud (`AttemptRecord.contact_map`), and so does the heuristic's
+   grasp when it lifts;
+4. for each such map the fitter, seeing only the cloud and the map, fits the hand and the best-energy
+   grasp is executed, from the successful grasp perturbed by the data engine's perturbation noise
+   ("perturbed") and, for the synthesized maps, from the heuristic grasp ("cold": it knows nothing of the
+   map's grasp).
 
 It prints the lift rate of each, on the scenes where a map exists, and writes the rows as JSON lines
 (resumable: finished scenes are skipped). Point contact, the collection stage timings.
@@ -31,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 
-def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int) -> dict:
+def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int,
+              fit_config_yaml: str = "") -> dict:
     import torch
 
     from adadex_drake.data.collector import collection_sequencer, shard_seed
@@ -65,32 +67,37 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             row["errors"].append(f"unreachable: {e}")
             return None
 
-    heuristic_W = None
+    heuristic_W, heuristic_rec = None, None
     try:
         heuristic_W = HeuristicGraspProposer(table_top_z=scenario.table.top_z).propose(obs.xyz_W)
-        rec = execute(heuristic_W)
-        row["heuristic"] = bool(rec is not None and rec.success)
+        heuristic_rec = execute(heuristic_W)
+        row["heuristic"] = bool(heuristic_rec is not None and heuristic_rec.success)
+        row["heuristic_touch"] = _touch(heuristic_rec)
     except GraspProposalError as e:
         row["heuristic"] = False
         row["errors"].append(f"heuristic: {e}")
     model = ex.station.object_model
-    synth = GraspSynthesizer().synthesize(model.mesh, synth_pool, seed=int(rng.integers(2**31)),
-                                          table_z=model.bottom_z)
-    ok = (synth.penetration <= 0.005) & (synth.contact_distance <= 0.012)
-    order = [i for i in np.argsort(synth.energy) if ok[i]][:synth_run]
-    successes = []
-    for g in states_to_world(synth.states[order], obs.X_WO):
-        rec = execute(g)
-        if rec is not None and rec.success:
-            successes.append(rec)
-    fitter = ContactMapFitter()
+    successes, order = [], []
+    if synth_run > 0:
+        synth = GraspSynthesizer().synthesize(model.mesh, synth_pool, seed=int(rng.integers(2**31)),
+                                              table_z=model.bottom_z)
+        ok = (synth.penetration <= 0.005) & (synth.contact_distance <= 0.012)
+        order = [i for i in np.argsort(synth.energy) if ok[i]][:synth_run]
+        for g in states_to_world(synth.states[order], obs.X_WO):
+            rec = execute(g)
+            if rec is not None and rec.success:
+                successes.append(rec)
+    fitter = ContactMapFitter(config=load_fit_config(fit_config_yaml))
     table_z_C = scenario.table.top_z - float(obs.p_WC[2])
-    for rec in successes[:maps]:
+    sources = [("synthesis", rec) for rec in successes[:maps]]
+    if row["heuristic"]:  # the heuristic's own map: can the decoder give back a grasp that robust?
+        sources.append(("heuristic", heuristic_rec))
+    for source, rec in sources:
         cloud_C, labels = rec.object_cloud[:, :3], rec.contact_map
         target_C = HandState.from_vector(rec.target)
-        entry = {"pads": [int(k) for k in np.unique(labels) if k > 0], "source_success": True}
+        entry = {"source": source, "pads": [int(k) for k in np.unique(labels) if k > 0], "source_touch": _touch(rec)}
         starts = {"perturbed": perturb(target_C, rng, PerturbationConfig())}
-        if heuristic_W is not None:
+        if heuristic_W is not None and source == "synthesis":
             starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
         for name, start_C in starts.items():
             t0 = time.perf_counter()
@@ -105,6 +112,9 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             best_C = HandState.from_vector(fit.states[0])
             out = execute(HandState(best_C.p + obs.p_WC, best_C.q, best_C.j))
             entry[name] = bool(out is not None and out.success)
+            entry[f"{name}_reason"] = out.reason if out is not None else "unreachable"
+            entry[f"{name}_touch"] = _touch(out)
+            entry[f"{name}_terms"] = {k: float(v[0]) for k, v in fit.terms.items()}
             entry[f"{name}_fit_s"] = fit_time
             entry[f"{name}_map_m"] = float(fit.terms["map"][0]) / max(1, int(fit.pads.sum()))
             entry[f"{name}_start_pos_err_m"] = float(np.linalg.norm(start_C.p - target_C.p))
@@ -113,6 +123,24 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     row["synthesized_run"] = len(order)
     row["synthesized_lifted"] = len(successes)
     return row
+
+
+def load_fit_config(text: str):
+    """A ContactFitConfig from YAML text ("" = the defaults), e.g. "w_map: 100" or "synthesis: {w_force_closure: 0}"."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    from adadex_drake.planning.contact_fit import ContactFitConfig
+    if not text.strip():
+        return ContactFitConfig()
+    return yaml_load_typed(schema=ContactFitConfig, data=text, defaults=ContactFitConfig()).validate()
+
+
+def _touch(rec) -> dict | None:
+    """What the pads felt at the pre-lift moment of an executed attempt: which pads (ids), total force (N)."""
+    if rec is None:
+        return None
+    return {"pads": [int(k) + 1 for k in np.flatnonzero(np.asarray(rec.in_contact) > 0)],
+            "force": float(np.sum(rec.force)), "palm_height": float(rec.state[2])}
 
 
 def _task(args):
@@ -126,8 +154,10 @@ def main(argv=None) -> int:
     p.add_argument("--placements", type=int, default=2, help="scenes per object")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--synth-pool", type=int, default=24)
-    p.add_argument("--synth-run", type=int, default=6, help="synthesized grasps executed per scene")
+    p.add_argument("--synth-run", type=int, default=6,
+                   help="synthesized grasps executed per scene (0: only the heuristic's map is fitted)")
     p.add_argument("--maps", type=int, default=2, help="measured maps fitted per scene at most")
+    p.add_argument("--fit-config", default="", help="ContactFitConfig overrides as YAML, e.g. 'w_map: 100'")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, required=True, help="JSON lines, one per scene (resumed)")
     args = p.parse_args(argv)
@@ -141,8 +171,9 @@ def main(argv=None) -> int:
                 done.add((r["object"], r["placement"]))
             except (json.JSONDecodeError, KeyError):
                 continue
-    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps) for k in range(args.placements)
-             for o in objects if (o, k) not in done]
+    load_fit_config(args.fit_config)  # a bad override fails here, not in every scene
+    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps, args.fit_config)
+             for k in range(args.placements) for o in objects if (o, k) not in done]
     print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.workers > 1:
@@ -172,15 +203,15 @@ def summarize(path: Path) -> None:
     h = np.mean([bool(r["heuristic"]) for r in with_map])
     print(f"heuristic on those scenes: {100 * h:.0f}% ({len(with_map)} scenes); on all: "
           f"{100 * np.mean([bool(r['heuristic']) for r in rows]):.0f}% ({len(rows)})")
-    for start in ("perturbed", "cold"):
-        fits = [m[start] for r in with_map for m in r["maps"] if m.get(start) is not None]
-        per_scene = [np.mean([m[start] for m in r["maps"] if m.get(start) is not None])
-                     for r in with_map if any(m.get(start) is not None for m in r["maps"])]
-        if fits:
+    for source in ("synthesis", "heuristic"):
+        for start in ("perturbed", "cold"):
+            fits = [m[start] for r in with_map for m in r["maps"]
+                    if m.get("source", "synthesis") == source and m.get(start) is not None]
+            if not fits:
+                continue
             t = [m[f"{start}_fit_s"] for r in with_map for m in r["maps"] if f"{start}_fit_s" in m]
-            print(f"fitted to the measured map, {start} start: {100 * np.mean(fits):.0f}% of {len(fits)} fits; "
-                  f"per scene {100 * np.mean(per_scene):.0f}%; fit {np.mean(t):.2f} s")
-
+            print(f"fitted to the measured maps of {source} successes, {start} start: {100 * np.mean(fits):.0f}% "
+                  f"of {len(fits)} fits (fit {np.mean(t):.2f} s)")
 
 if __name__ == "__main__":
     sys.exit(main())
