@@ -39,6 +39,22 @@ def test_cloud_sdf_of_a_sampled_sphere_matches_the_sphere():
         CloudSDF(np.vstack([pts, [np.nan, 0, 0]]))
 
 
+def test_hull_sdf_is_exact_inside_and_on_the_faces_and_fills_a_mugs_cavity():
+    from adadex_drake.planning.cloud_sdf import HullSDF
+    box = trimesh.creation.box((0.06, 0.04, 0.10))
+    pts, _ = trimesh.sample.sample_surface_even(box, 1024, seed=0)
+    hull = HullSDF(pts)
+    q = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.06], [0.02, 0.0, 0.0], [0.05, 0.0, 0.0]])
+    d, n = hull.query(q)
+    np.testing.assert_allclose(d.numpy(), [-0.02, 0.01, -0.01, 0.02], atol=1e-3)
+    np.testing.assert_allclose(n.numpy()[1], [0, 0, 1], atol=1e-6)
+    mug = get_object("mug_00").mesh
+    inside_cup = mug.bounds.mean(axis=0) + [0, 0, 0.2 * (mug.bounds[1, 2] - mug.bounds[0, 2])]
+    assert float(HullSDF(mug.vertices).query(torch.as_tensor(inside_cup[None], dtype=torch.float32))[0]) < 0
+    with pytest.raises(ValueError, match="flat"):
+        HullSDF(np.c_[np.random.default_rng(0).uniform(size=(100, 2)), np.zeros(100)])
+
+
 @pytest.fixture(scope="module")
 def known_grasp():
     """A box's cloud, a synthesized grasp on it, and the contact map that grasp's pads leave (points

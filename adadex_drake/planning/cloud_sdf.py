@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-__all__ = ["CloudSDF"]
+__all__ = ["CloudSDF", "HullSDF"]
 
 
 class CloudSDF:
@@ -97,3 +97,45 @@ def _oriented_normals(points: np.ndarray, neighbours: int) -> np.ndarray:
     if ((points - centre) * normals).sum() < 0:
         normals *= -1.0
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+class HullSDF:
+    """Signed distance (m) to the convex hull of a point cloud: max over the hull's facets of n_f . x - d_f.
+
+    Exact inside the hull and on the facets' side of it; outside near an edge or a vertex it is a lower
+    bound (the distance to the facet's plane). Cavities, holes and thin walls are filled: a mug reads as a
+    solid cylinder, so the hand grasps it from outside. One (P, F) product per query, F ~ 100-300 facets.
+
+    Args:
+      points: (N, 3) cloud, N >= 16, finite, not flat.
+    Attributes:
+      resolution: a nominal 3 mm (the name `GraspEnergy` reads for its culling margin).
+    """
+
+    def __init__(self, points: np.ndarray, *, dtype: torch.dtype = torch.float32):
+        import trimesh
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 16 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"HullSDF needs a finite (N >= 16, 3) cloud, got shape {pts.shape}")
+        with np.errstate(invalid="ignore", divide="ignore"):  # a flat hull has no centre of mass
+            try:
+                hull = trimesh.convex.convex_hull(pts)
+            except Exception as e:  # qhull raises its own error types on degenerate clouds
+                raise ValueError(f"HullSDF: no convex hull of the cloud: {e}") from e
+            flat = not hull.is_watertight or hull.volume <= 1e-9
+        if flat:
+            raise ValueError("HullSDF: the cloud's convex hull is flat")
+        normals = np.array(hull.face_normals, dtype=np.float64)
+        offsets = (normals * np.asarray(hull.triangles_center)).sum(axis=1)
+        self.normals = torch.as_tensor(normals, dtype=dtype)
+        self.offsets = torch.as_tensor(offsets, dtype=dtype)
+        self.points = torch.as_tensor(pts, dtype=dtype)
+        self.resolution = 0.003
+
+    def query(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Signed distance (...,) in m and outward unit normal (..., 3) at points x (..., 3)."""
+        shape = x.shape[:-1]
+        q = x.reshape(-1, 3)
+        d = q @ self.normals.T - self.offsets  # (P, F)
+        sdf, k = d.max(dim=1)
+        return sdf.view(shape), self.normals[k].reshape(*shape, 3)

@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from adadex_drake.data.synthesis import GraspEnergy, SynthesisConfig, anneal
 from adadex_drake.hand.spec import NUM_PADS, HandSpec, shadow_hand_spec
 from adadex_drake.hand.torch_kinematics import STATE_DIM, TorchHandKinematics
-from adadex_drake.planning.cloud_sdf import CloudSDF
+from adadex_drake.planning.cloud_sdf import CloudSDF, HullSDF
 
 __all__ = ["ContactFitConfig", "ContactFitResult", "ContactMapFitter"]
 
@@ -57,6 +57,9 @@ class ContactFitConfig:
     joint_std: float = 0.15
     #: fewest points a pad's region needs to count as touched (smaller regions are noise).
     min_region_points: int = 3
+    #: the object's surface for the distance terms: "cloud" (`CloudSDF`, the point-set surface) or "hull"
+    #: (`HullSDF`, its convex hull: cavities filled, grasps from outside).
+    surface: str = "cloud"
     #: step schedule and the shared energy terms' weights.
     synthesis: SynthesisConfig = field(default_factory=_fit_schedule)
 
@@ -67,6 +70,8 @@ class ContactFitConfig:
                 raise ValueError(f"ContactFitConfig.{name} must be finite and >= 0, got {v}")
         if self.particles_per_guess < 1 or self.min_region_points < 1:
             raise ValueError("ContactFitConfig: particles_per_guess and min_region_points must be >= 1")
+        if self.surface not in ("cloud", "hull"):
+            raise ValueError(f"ContactFitConfig.surface must be 'cloud' or 'hull', got {self.surface!r}")
         self.synthesis.validate()
         return self
 
@@ -148,7 +153,7 @@ class ContactMapFitter:
         if not pads.any():
             raise ValueError("ContactMapFitter: the contact map labels no pad region (every point 'no contact')")
         gen = torch.Generator().manual_seed(int(seed))
-        sdf = CloudSDF(cloud, dtype=self.dtype)
+        sdf = CloudSDF(cloud, dtype=self.dtype) if self.config.surface == "cloud" else HullSDF(cloud, dtype=self.dtype)
         scfg = self.config.synthesis
         cfg = self.config
         target = torch.as_tensor(np.nan_to_num(centroids), dtype=self.dtype)
