@@ -105,6 +105,13 @@ def test_objects_that_cannot_be_imported_are_skipped_with_the_reason_or_stop_a_s
         resolve_objects("seen", str(tmp_path), skipped=[])
 
 
+def test_skipped_objects_of_several_runs_are_listed_once_unless_one_run_used_them():
+    from adadex_drake.eval.protocol import still_skipped
+    a = {"skipped_objects": [{"file": "/s/napkin.obj", "reason": "flat"}, {"file": "/s/cup.obj", "reason": "open"}]}
+    b = {"skipped_objects": [{"file": "/s/napkin.obj", "reason": "flat"}]}
+    assert still_skipped([a, b], [{"spec": "/s/cup.obj"}]) == [{"file": "/s/napkin.obj", "reason": "flat"}]
+
+
 def test_the_report_lists_the_skipped_objects(tmp_path):
     from adadex_drake.eval.report import write_report
     out = tmp_path / "eval"

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from adadex_drake.atomic_io import write_text_atomic
-from adadex_drake.eval.protocol import COMPARABLE, TrialLog, write_json_atomic
+from adadex_drake.eval.protocol import COMPARABLE, TrialLog, still_skipped, write_json_atomic
 
 __all__ = ["MergeError", "merge_evaluations"]
 
@@ -75,6 +75,7 @@ def merge_evaluations(out, sources) -> dict:
                 methods.append(r["method"])
     config = {**{k: base.get(k) for k in base if k not in ("objects", "methods", "command")},
               "methods": methods, "objects": list(objects.values()),
+              "skipped_objects": still_skipped([c for _, c, _ in loaded], list(objects.values())),
               "trials_per_object": max(int(c.get("trials_per_object", 0)) for _, c, _ in loaded),
               "command": "python -m adadex_drake.evaluate merge " + " ".join(map(str, [out, *sources])),
               "merged_from": [{"folder": str(f), "command": c.get("command"), "trials": len(r)}

@@ -425,6 +425,13 @@ def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
     return old
 
 
+def still_skipped(configs: list[dict], objects: list[dict]) -> list[dict]:
+    """The skipped mesh files of several configs, once each, less those that one of `objects` uses."""
+    used = {o["spec"] for o in objects}
+    skipped = {d["file"]: d for c in configs for d in c.get("skipped_objects", [])}
+    return [d for f, d in skipped.items() if f not in used]
+
+
 def merged_config(old: dict | None, cfg: EvalConfig) -> dict:
     """config.json content: `cfg`, with the methods and objects of earlier runs into the same folder kept."""
     new = cfg.as_json()
@@ -432,9 +439,7 @@ def merged_config(old: dict | None, cfg: EvalConfig) -> dict:
         new["methods"] = list(dict.fromkeys([*old.get("methods", []), *new["methods"]]))
         seen = {o["key"] for o in new["objects"]}
         new["objects"] = [*new["objects"], *[o for o in old.get("objects", []) if o["key"] not in seen]]
-        used = {o["spec"] for o in new["objects"]}
-        skipped = {d["file"]: d for d in [*old.get("skipped_objects", []), *new["skipped_objects"]]}
-        new["skipped_objects"] = [d for f, d in skipped.items() if f not in used]
+        new["skipped_objects"] = still_skipped([old, new], new["objects"])
         new["trials_per_object"] = max(int(old.get("trials_per_object", 0)), int(new["trials_per_object"]))
         new["created"] = old.get("created")
     new.setdefault("created", None)

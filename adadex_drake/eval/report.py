@@ -306,8 +306,8 @@ def _markdown(res: dict, name: str) -> str:
     errors = {m: res["success"][m]["all"] for m in res["methods"] if res["success"][m]["all"]["errors"]}
     if errors:
         lines += ["", "**Trials recorded with an error:** "
-                  + ", ".join(f"{m}: {a['errors']} ({a.get('raised', a['errors'])} raised and count as failures, "
-                              f"{a.get('refinement_errors', 0)} with a judge / corrector error, lifted as they were)"
+                  + ", ".join(f"{m}: {a['errors']} ({a['raised']} raised and count as failures, "
+                              f"{a['refinement_errors']} with a judge / corrector error, lifted as they were)"
                               for m, a in errors.items())
                   + " — see `error` and `refinement_errors` in trials.jsonl; rerun them with `--retry-errors`."]
     gain = res.get("gain_adadexgrasp_over_no_adaptation")

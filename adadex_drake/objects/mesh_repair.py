@@ -126,9 +126,9 @@ def _clean(mesh: trimesh.Trimesh, steps: list[str]) -> trimesh.Trimesh:
     if len(out.faces) == 0:
         raise MeshRepairError("every face is degenerate (zero area)")
     consistent = out.is_winding_consistent
-    before = out.face_normals.copy() if len(out.faces) else None
+    before = out.face_normals.copy()
     _outward(out)
-    if before is not None and len(out.faces) == len(before) and not consistent:
+    if not consistent and len(out.faces) == len(before):
         flipped = int(np.count_nonzero(np.einsum("ij,ij->i", before, out.face_normals) < 0))
         if flipped:
             steps.append(_count(flipped, "inconsistently wound face", "inconsistently wound faces", "flipped"))
