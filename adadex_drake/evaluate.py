@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-candidates", type=int, default=1,
                    help="learned proposer: candidates drawn by a stochastic pose generator (first is used)")
     p.add_argument("--analytic-candidates", type=int, default=16, help="analytic baseline: grasps optimised per trial")
+    p.add_argument("--map-grasp", default="",
+                   help="YAML overrides of the decoded first grasp's MapGraspConfig, e.g. 'hypotheses: false'")
     p.add_argument("--max-sim-time", type=float, default=40.0,
                    help="simulated seconds per trial at most (K = 5 re-grasps take ~26 s)")
     p.add_argument("--push-test", action="store_true",
@@ -156,7 +158,8 @@ def _run(argv) -> int:
     cfg = EvalConfig(seed=args.seed, contact=args.contact, weights=args.weights, ablation_weights=args.ablation_weights,
                      tau=args.tau, max_iterations=args.max_iterations, num_candidates=args.num_candidates,
                      analytic_candidates=args.analytic_candidates, max_sim_time=args.max_sim_time,
-                     push_test=args.push_test, ppo_policy=args.ppo_policy, methods=methods,
+                     push_test=args.push_test, ppo_policy=args.ppo_policy, map_grasp=args.map_grasp,
+                     methods=methods,
                      trials_per_object=args.trials_per_object,
                      command=shlex.join(["python", "-m", "adadex_drake.evaluate", *argv]))
     ctx = cfg.context()

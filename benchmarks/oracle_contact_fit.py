@@ -24,16 +24,16 @@ this script's scene seeds from its own --seed via `data.collector.shard_seed`).
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from scene_runs import done_scenes, run_scenes
 
 
 def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int,
-              fit_config_yaml: str = "") -> dict:
+              fit_config_yaml: str = "", decoder: str = "fit") -> dict:
     import torch
 
     from adadex_drake.data.collector import collection_sequencer, shard_seed
@@ -42,7 +42,9 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     from adadex_drake.data.synthesis import GraspSynthesizer
     from adadex_drake.hand.state import HandState
     from adadex_drake.planning.contact_fit import ContactMapFitter
+    from adadex_drake.planning.contact_ik import ContactIKError
     from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+    from adadex_drake.planning.map_decoder import ContactMapDecoder
     from adadex_drake.scenario import load_scenario
 
     torch.set_num_threads(1)
@@ -87,7 +89,8 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             rec = execute(g)
             if rec is not None and rec.success:
                 successes.append(rec)
-    fitter = ContactMapFitter(config=load_fit_config(fit_config_yaml))
+    fitter = ContactMapFitter(config=load_fit_config(fit_config_yaml)) if decoder == "fit" else None
+    ik_decoder = ContactMapDecoder() if decoder == "ik" else None
     table_z_C = scenario.table.top_z - float(obs.p_WC[2])
     sources = [("synthesis", rec) for rec in successes[:maps]]
     if row["heuristic"]:  # the heuristic's own map: can the decoder give back a grasp that robust?
@@ -101,22 +104,27 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
         for name, start_C in starts.items():
             t0 = time.perf_counter()
+            fit = None
             try:
-                fit = fitter.fit(cloud_C, labels, start_C.to_vector()[None], table_z=table_z_C,
-                                 seed=int(rng.integers(2**31)))
-            except ValueError as e:
+                if fitter is not None:
+                    fit = fitter.fit(cloud_C, labels, start_C.to_vector()[None], table_z=table_z_C,
+                                     seed=int(rng.integers(2**31)))
+                    best_C = HandState.from_vector(fit.states[0])
+                else:
+                    best_C = ik_decoder.decode(cloud_C, labels, start_C)
+            except (ValueError, ContactIKError) as e:
                 entry[name] = None
                 row["errors"].append(f"fit {name}: {e}")
                 continue
             fit_time = time.perf_counter() - t0
-            best_C = HandState.from_vector(fit.states[0])
             out = execute(HandState(best_C.p + obs.p_WC, best_C.q, best_C.j))
             entry[name] = bool(out is not None and out.success)
             entry[f"{name}_reason"] = out.reason if out is not None else "unreachable"
             entry[f"{name}_touch"] = _touch(out)
-            entry[f"{name}_terms"] = {k: float(v[0]) for k, v in fit.terms.items()}
             entry[f"{name}_fit_s"] = fit_time
-            entry[f"{name}_map_m"] = float(fit.terms["map"][0]) / max(1, int(fit.pads.sum()))
+            if fit is not None:
+                entry[f"{name}_terms"] = {k: float(v[0]) for k, v in fit.terms.items()}
+                entry[f"{name}_map_m"] = float(fit.terms["map"][0]) / max(1, int(fit.pads.sum()))
             entry[f"{name}_start_pos_err_m"] = float(np.linalg.norm(start_C.p - target_C.p))
             entry[f"{name}_fit_pos_err_m"] = float(np.linalg.norm(best_C.p - target_C.p))
         row["maps"].append(entry)
@@ -158,38 +166,22 @@ def main(argv=None) -> int:
                    help="synthesized grasps executed per scene (0: only the heuristic's map is fitted)")
     p.add_argument("--maps", type=int, default=2, help="measured maps fitted per scene at most")
     p.add_argument("--fit-config", default="", help="ContactFitConfig overrides as YAML, e.g. 'w_map: 100'")
+    p.add_argument("--decoder", choices=("fit", "ik"), default="fit",
+                   help="fit: ContactMapFitter (energy); ik: ContactMapDecoder (pads on the regions by IK)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, required=True, help="JSON lines, one per scene (resumed)")
     args = p.parse_args(argv)
     from adadex_drake.objects.registry import list_objects
     objects = args.objects.split(",") if args.objects else [e.name for e in list_objects(args.split)]
-    done = set()
-    if args.out.exists():
-        for line in args.out.read_text().splitlines():
-            try:
-                r = json.loads(line)
-                done.add((r["object"], r["placement"]))
-            except (json.JSONDecodeError, KeyError):
-                continue
+    done = done_scenes(args.out)
     load_fit_config(args.fit_config)  # a bad override fails here, not in every scene
-    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps, args.fit_config)
+    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps, args.fit_config, args.decoder)
              for k in range(args.placements) for o in objects if (o, k) not in done]
     print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    if args.workers > 1:
-        from adadex_drake.process_pool import run_in_worker_processes
-        results = run_in_worker_processes(_task, tasks, workers=args.workers, tasks_per_worker=4)
-    else:
-        results = (_task(t) for t in tasks)
-    with open(args.out, "a") as f:
-        for row in results:
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-            fits = [(m.get("perturbed"), m.get("cold")) for m in row["maps"]]
-            print(f"{row['object']} #{row['placement']}: heuristic {row['heuristic']}, "
-                  f"{row['synthesized_lifted']}/{row['synthesized_run']} synthesized lifted, fits {fits}",
-                  file=sys.stderr)
+    run_scenes(_task, tasks, args.out, workers=args.workers, describe=lambda row: (
+        f"{row['object']} #{row['placement']}: heuristic {row['heuristic']}, "
+        f"{row['synthesized_lifted']}/{row['synthesized_run']} synthesized lifted, "
+        f"fits {[(m.get('perturbed'), m.get('cold')) for m in row['maps']]}"))
     summarize(args.out)
     return 0
 

@@ -306,6 +306,25 @@ def test_learned_candidates_are_the_deployed_proposers_grasp(tmp_path):
                       learned_per_shard=1).validate()
 
 
+def test_learned_candidates_can_be_the_grasp_decoded_from_the_map(tmp_path):
+    """`learned_decoded`: the shard's learned attempt is the deployed first grasp (the map-decoded one, the
+    best of `MapGraspProposer`'s ranked candidates), not the regressed grasp of the same cloud."""
+    from adadex_drake.data.collector import run_tasks
+    from adadex_drake.data.schema import SOURCES
+    from adadex_drake.hand.state import HandState
+    targets = {}
+    for decoded in (False, True):
+        cfg = CollectConfig(attempts_per_shard=1, heuristic_per_shard=0, synthesis_per_shard=0, learned_per_shard=1,
+                            learned_decoded=decoded)
+        store = AttemptStore(tmp_path / f"decoded_{decoded}.zarr", create=True)
+        list(run_tasks(plan_tasks(str(store.path), ["box_00"], 1, 0, _scenario(), cfg, provenance(0)), workers=1))
+        rows, _ = store.read_all(fields=["source", "target"])
+        assert list(rows["source"]) == [SOURCES["learned"]]
+        targets[decoded] = HandState.from_vector(rows["target"][0])
+    assert np.linalg.norm(targets[True].p - targets[False].p) > 1e-3  # another grasp: the decoder ran
+    assert np.linalg.norm(targets[True].p) < 0.3  # frame C: near the object
+
+
 def test_worker_pools_are_replaced_in_chunks_without_hanging(tmp_path, monkeypatch):
     """Workers are recycled by running the shards in chunks of workers x SHARDS_PER_WORKER, a fresh pool per
     chunk (with `max_tasks_per_child`, Python 3.11's pool hangs once every worker reached its limit,

@@ -37,6 +37,7 @@ from adadex_drake.data.synthesis import GraspSynthesizer, SynthesisConfig
 from adadex_drake.hand.state import HandState
 from adadex_drake.objects.registry import get_object
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+from adadex_drake.planning.map_grasp import MapGraspConfig
 from adadex_drake.process_pool import one_torch_thread as _worker_init, run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 from adadex_drake.scenario import Scenario
@@ -66,6 +67,10 @@ class CollectConfig:
     synthesis_pool: int = 24  # candidates optimised per shard; the best pass the filter and are run
     learned_per_shard: int = 0  # grasps of the learned proposer (1 with a deterministic pose generator)
     learned_weights: str = ""  # folder of the cmap and pose models ("" = the shipped weights)
+    # The learned grasps read off the contact map by IK (the deployed first grasp, `planning.map_grasp`):
+    # the best `learned_per_shard` of its ranked candidates. False: the pose generator's regressed grasp.
+    learned_decoded: bool = False
+    learned_map_grasp: MapGraspConfig = field(default_factory=MapGraspConfig)
     max_penetration: float = 0.005  # m, synthesized candidates deeper in the object are not run
     max_contact_distance: float = 0.012  # m, mean pad-to-surface distance of the chosen pads
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
@@ -79,6 +84,7 @@ class CollectConfig:
             raise ValueError("CollectConfig: heuristic + synthesis + learned candidates exceed attempts_per_shard")
         if self.learned_per_shard < 0:
             raise ValueError("CollectConfig.learned_per_shard must be >= 0")
+        self.learned_map_grasp.validate()
 
 
 def load_collect_config(filename=None, data=None) -> CollectConfig:
@@ -215,7 +221,7 @@ def run_shard(task: ShardTask) -> ShardSummary:
         for g in states_to_world(synth.states[order], obs.X_WO):
             base_targets.append(g)
             attempt(g, SOURCES["synthesis"])
-    for g in _learned_grasps(cfg, obs, seed=int(rng.integers(2**31))):
+    for g in _learned_grasps(cfg, obs, seed=int(rng.integers(2**31)), table_top_z=scenario.table.top_z):
         base_targets.append(g)
         attempt(g, SOURCES["learned"])
     # Perturbations around successes (round robin), or around the base candidates if none succeeded.
@@ -251,9 +257,10 @@ def run_shard(task: ShardTask) -> ShardSummary:
 _LEARNED_MODELS: dict[str, object] = {}  # weights folder -> GraspModels (cmap, pose), per process
 
 
-def _learned_grasps(cfg: CollectConfig, obs, *, seed: int) -> list[HandState]:
+def _learned_grasps(cfg: CollectConfig, obs, *, seed: int, table_top_z: float) -> list[HandState]:
     """The learned proposer's grasps (world frame) for the shard's cloud: the deployed `LearnedGraspProposer`
-    system evaluated on a fixed point-cloud input. Its models are loaded once per process."""
+    system evaluated on a fixed point-cloud input (decoded from the map when `learned_decoded`). Its models
+    are loaded once per process."""
     if cfg.learned_per_shard <= 0:
         return []
     from adadex_drake.models.pretrained import load_models
@@ -264,7 +271,9 @@ def _learned_grasps(cfg: CollectConfig, obs, *, seed: int) -> list[HandState]:
         _LEARNED_MODELS[key] = load_models(cfg.learned_weights or None, names=("cmap", "pose"))
     m = _LEARNED_MODELS[key]
     n = cfg.learned_per_shard if getattr(m.pose, "latent_dim", 0) else 1
-    proposer = LearnedGraspProposer(m.contact_map, m.pose, num_candidates=n, seed=seed)
+    decoder = cfg.learned_map_grasp if cfg.learned_decoded else None
+    proposer = LearnedGraspProposer(m.contact_map, m.pose, num_candidates=n, seed=seed, decoder=decoder,
+                                    table_top_z=table_top_z)
     ctx = proposer.CreateDefaultContext()
     proposer.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(obs.xyz_W, obs.rgb))
     candidates = np.asarray(proposer.GetOutputPort("grasp_candidates").Eval(ctx), dtype=np.float64)

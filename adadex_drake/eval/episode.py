@@ -81,7 +81,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     # The first look: the proposer sees the cloud with the hand parked out of view.
     target_vec = pipeline.proposer.GetOutputPort("target_grasp").Eval(pipeline.proposer.GetMyContextFromRoot(ctx))
     target = HandState.from_vector(target_vec) if np.all(np.isfinite(target_vec)) else None
-    proposer_error = proposer_failure(pipeline.proposer, target)
+    proposer_error = proposer_failure(pipeline.proposer, target, ctx)
     if target is not None:
         # Turn the parked hand to the grasp orientation and centre the root chart there (see hand.model).
         station.hand.set_hand_state(pc, HandState(PARK_POSITION_W, target.q, np.zeros(22)))
@@ -146,13 +146,30 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
                          target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall,
                                                 "proposer_error": proposer_error,
+                                                **first_grasp_extras(pipeline.proposer, ctx),
                                                 **refinement_extras(pipeline, ctx)})
 
 
-def proposer_failure(proposer, target: HandState | None) -> str:
-    """Why `proposer` gave no grasp ("" when it gave one). The proposers still keep this message on the
-    System (`last_error`), not in the Context: read it right after the first look."""
-    return "" if target is not None else str(getattr(proposer, "last_error", "") or "")
+def proposer_failure(proposer, target: HandState | None, root_context) -> str:
+    """Why `proposer` gave no grasp ("" when it gave one): its `proposal.error` output in this context when
+    it has one; else the message older proposers keep on the System (`last_error`), read right after the
+    first look."""
+    if target is not None:
+        return ""
+    if proposer.HasOutputPort("proposal.error"):
+        return str(proposer.GetOutputPort("proposal.error").Eval(proposer.GetMyContextFromRoot(root_context)))
+    return str(getattr(proposer, "last_error", "") or "")
+
+
+def first_grasp_extras(proposer, root_context) -> dict:
+    """How a ranking proposer chose its grasp (its `proposal` output, a `MapGraspProposal`): the chosen
+    candidate's source and map score, and how many candidates there were. {} for other proposers."""
+    if not proposer.HasOutputPort("proposal"):
+        return {}
+    p = proposer.GetOutputPort("proposal").Eval(proposer.GetMyContextFromRoot(root_context))
+    if not len(p.states_W):
+        return {"first_grasp": {"source": "", "score": None, "candidates": 0}}
+    return {"first_grasp": {"source": p.sources[0], "score": float(p.scores[0]), "candidates": len(p.states_W)}}
 
 
 def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:

@@ -176,7 +176,7 @@ def run_hardware_episode(scenario: Scenario, *, pipeline: GraspPipeline, meshcat
     if fault:
         reason = fault
     elif status.mode == Mode.FAILED:
-        reason = ": ".join(r for r in (status.failure, proposer_failure(pipeline.proposer, target)) if r)
+        reason = ": ".join(r for r in (status.failure, proposer_failure(pipeline.proposer, target, ctx)) if r)
     elif status.mode != Mode.DONE:
         reason = f"timeout: still in {status.mode.name.lower()} at {ctx.get_time():.1f} s"
     elif has_truth:

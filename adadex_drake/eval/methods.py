@@ -7,15 +7,17 @@ method, so methods differ only in their decisions.
 
     name                      proposer                         closed loop (judge, corrector)
     heuristic                 HeuristicGraspProposerSystem     - (open loop)
-    no-adaptation             LearnedGraspProposer             - (open loop; = ablation-no-adaptation)
-    adadexgrasp               LearnedGraspProposer             classifier, adapter
-    adadexgrasp-keep-best     LearnedGraspProposer             classifier, adapter; after K corrections
+    no-adaptation             LearnedGraspProposer, decoded    - (open loop; = ablation-no-adaptation)
+    adadexgrasp               LearnedGraspProposer, decoded    classifier, adapter
+    adadexgrasp-keep-best     LearnedGraspProposer, decoded    classifier, adapter; after K corrections
                                                                back to the best-judged grasp, then lift
-    resample-cl               LearnedGraspProposer             classifier, ResampleCorrector
+    ablation-regressed-pose   LearnedGraspProposer, regressed  - (open loop): the paper's first grasp
+    adadexgrasp-regressed-pose  LearnedGraspProposer, regressed  classifier, adapter
+    resample-cl               LearnedGraspProposer, regressed  classifier, ResampleCorrector
     intuitive-closed-loop     HeuristicGraspProposerSystem     ContactCountJudge, MoveCloserCorrector
-    intuitive-closed-loop-learned  LearnedGraspProposer        ContactCountJudge, MoveCloserCorrector
+    intuitive-closed-loop-learned  LearnedGraspProposer, regressed  ContactCountJudge, MoveCloserCorrector
     analytic                  AnalyticGraspProposer            - (open loop)
-    ablation-*                LearnedGraspProposer             classifier, adapter (some ablated models)
+    ablation-*                LearnedGraspProposer, decoded    classifier, adapter (some ablated models)
     ppo                       (heuristic grasp as the goal)    a PPO policy drives the hand at 10 Hz from
                                                                proprioception, touch and the cloud
                                                                (`MethodParts.episode`, adadex_drake.rl)
@@ -23,6 +25,10 @@ method, so methods differ only in their decisions.
                                                                vision evaluator's best (DexDiffuser)
     diffuser-vt               DiffuserGraspProposer            EvaluatorJudge (visuo-tactile evaluator),
                                                                EvaluatorGradientCorrector (DexDiffuser-VT)
+
+"decoded": the pose generator's grasp is a coarse guess and the grasp is read off the contact map by IK
+(`planning.map_grasp`, `MethodContext.map_grasp`); "regressed": the pose generator's output itself (the
+paper's h'_psi2; the baselines built on the learned proposer keep it).
 
 The DexDiffuser baselines (`adadex_drake.eval.diffuser_baseline`) read ``<weights>/diffuser``,
 ``diffuser_evaluator`` (both) and ``diffuser_evaluator_vt`` (diffuser-vt), trained with
@@ -77,6 +83,8 @@ class MethodContext:
       analytic_candidates: grasps the analytic baseline optimises per trial.
       ppo_policy: the ``ppo`` method's trained policy (run folder or .zip; None: ``<weights>/ppo/``).
       diffuser_samples: grasps the DexDiffuser proposer samples and ranks per trial (N).
+      map_grasp: YAML overrides of `planning.map_grasp.MapGraspConfig` for the methods whose first grasp is
+        decoded from the contact map ("" = the defaults).
     """
 
     weights: str | None = None
@@ -88,6 +96,7 @@ class MethodContext:
     analytic_candidates: int = 16
     ppo_policy: str | None = None
     diffuser_samples: int = 16
+    map_grasp: str = ""
 
     def ppo_policy_path(self) -> Path:
         return Path(self.ppo_policy).expanduser() if self.ppo_policy else self.weights_dir() / "ppo"
@@ -201,18 +210,37 @@ def _heuristic_proposer(scenario):
     return HeuristicGraspProposerSystem(table_top_z=scenario.table.top_z)
 
 
-def _learned_proposer(ctx, cmap, pose):
+def map_grasp_config(ctx: MethodContext):
+    """The `MapGraspConfig` of `ctx.map_grasp` (YAML overrides of the defaults); MethodError if it is bad."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    from adadex_drake.planning.map_grasp import MapGraspConfig
+    if not ctx.map_grasp.strip():
+        return MapGraspConfig()
+    try:
+        return yaml_load_typed(schema=MapGraspConfig, data=ctx.map_grasp, defaults=MapGraspConfig()).validate()
+    except (RuntimeError, ValueError) as e:
+        raise MethodError(f"--map-grasp {ctx.map_grasp!r}: {e}") from None
+
+
+def _learned_proposer(ctx, cmap, pose, scenario=None):
+    """The learned proposer; with a scenario, its grasp decoded from the contact map (`MapGraspConfig`),
+    without one the pose generator's regressed grasp (the paper's h'_psi2 output)."""
     from adadex_drake.systems.grasp_pose_generator import LearnedGraspProposer
     n = ctx.num_candidates if getattr(pose, "latent_dim", 0) else 1
-    return LearnedGraspProposer(cmap, pose, num_candidates=n, seed=ctx.seed % (2**31))
+    if scenario is None:
+        return LearnedGraspProposer(cmap, pose, num_candidates=n, seed=ctx.seed % (2**31))
+    return LearnedGraspProposer(cmap, pose, num_candidates=n, seed=ctx.seed % (2**31),
+                                decoder=map_grasp_config(ctx), table_top_z=scenario.table.top_z)
 
 
 def _build_heuristic(ctx, scenario, name):
     return MethodParts(_heuristic_proposer(scenario))
 
 
-def _build_no_adaptation(ctx, scenario, name):
-    return MethodParts(_learned_proposer(ctx, _base_model(ctx, "cmap", name), _base_model(ctx, "pose", name)))
+def _build_no_adaptation(ctx, scenario, name, decoded=True):
+    return MethodParts(_learned_proposer(ctx, _base_model(ctx, "cmap", name), _base_model(ctx, "pose", name),
+                                         scenario if decoded else None))
 
 
 def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last"):
@@ -221,7 +249,7 @@ def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last"):
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
-def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last"):
+def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True):
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -232,7 +260,8 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last"):
             judge = DenseTactileJudge(classifier, sat)
         if adapter.config.get("dense_tactile"):
             corrector = DenseTactileCorrector(adapter, sat, seed=ctx.seed % (2**31))
-    return MethodParts(_learned_proposer(ctx, cmap, pose), _refinement(scenario, ctx, judge, corrector, final_grasp))
+    return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
+                       _refinement(scenario, ctx, judge, corrector, final_grasp))
 
 
 def _build_resample(ctx, scenario, name):
@@ -333,11 +362,18 @@ ABLATION_METHODS: dict[str, tuple[str, str, tuple | None]] = {
 def _registry() -> dict[str, MethodSpec]:
     m = [
         MethodSpec("heuristic", "the heuristic (geometric) proposer, open loop", _build_heuristic),
-        MethodSpec("no-adaptation", "learned contact map + pose generator, open loop", _build_no_adaptation,
-                   models=("cmap", "pose"), paper=(81, 78, 59), paper_name="w/o adaptation"),
-        MethodSpec("adadexgrasp", "learned proposer + classifier-triggered adapter corrections (the paper's method)",
-                   _build_adadexgrasp, models=("cmap", "pose", "classifier", "adapter"), closed_loop=True,
-                   paper=(91, 82, 83), paper_name="Ours"),
+        MethodSpec("no-adaptation", "learned contact map + pose generator, the grasp decoded from the map by IK, "
+                   "open loop", _build_no_adaptation, models=("cmap", "pose"), paper=(81, 78, 59),
+                   paper_name="w/o adaptation"),
+        MethodSpec("adadexgrasp", "the decoded first grasp + classifier-triggered adapter corrections (the "
+                   "paper's method)", _build_adadexgrasp, models=("cmap", "pose", "classifier", "adapter"),
+                   closed_loop=True, paper=(91, 82, 83), paper_name="Ours"),
+        MethodSpec("ablation-regressed-pose", "the paper's first grasp: the pose generator's regressed grasp on "
+                   "the unconditional contact map, open loop", _with_name(_build_no_adaptation, decoded=False),
+                   models=("cmap", "pose")),
+        MethodSpec("adadexgrasp-regressed-pose", "as adadexgrasp from the regressed first grasp",
+                   _with_name(_build_adadexgrasp, decoded=False), models=("cmap", "pose", "classifier", "adapter"),
+                   closed_loop=True),
         MethodSpec("adadexgrasp-keep-best", "as adadexgrasp, but after K corrections without a predicted "
                    "success it returns to the best-judged grasp before lifting (RefinementConfig.final_grasp "
                    "best)", _with_name(_build_adadexgrasp, final_grasp="best"),
@@ -390,6 +426,7 @@ def check_method(name: str, ctx: MethodContext) -> None:
     """Fails early (MethodError / NotImplementedError) when `name` cannot be built: unknown, a placeholder,
     or weights missing. Loads (and caches) the models it needs."""
     spec = get_method(name)
+    map_grasp_config(ctx)  # a bad --map-grasp fails here, not in every trial
     if not spec.implemented:
         spec.build(ctx, None, name)  # raises NotImplementedError with the message
     if spec.check is not None:

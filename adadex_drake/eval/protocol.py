@@ -255,6 +255,7 @@ def episode_record(rec: dict, result, scenario, *, closed_loop: bool, wall0: flo
         closed_loop=closed_loop, iterations=iterations, triggered=(iterations >= 1) if closed_loop else None,
         probabilities=ex.get("probabilities", []), corrections=ex.get("corrections", []),
         refinement_errors=ex.get("refinement_errors", []), proposer_error=ex.get("proposer_error", ""),
+        first_grasp=ex.get("first_grasp"),
         tactile_force=force, tactile_intensity=intensity, contact_pads=int(touching.sum()),
         fingers_in_contact=int(touching[:5].sum()),
         mean_intensity=float(intensity[touching].mean()) if touching.any() else 0.0,
@@ -369,7 +370,7 @@ def _run_on_ray(tasks: list[TrialTask], address: str, workers: int, trials_per_w
 # ---- the run's configuration ------------------------------------------------------------------------
 #: config.json fields that must match to resume into an existing output folder.
 COMPARABLE = ("seed", "contact", "scenario_sha256", "weights", "ablation_weights", "tau", "max_iterations",
-              "num_candidates", "analytic_candidates", "max_sim_time", "push_test", "ppo_policy")
+              "num_candidates", "analytic_candidates", "max_sim_time", "push_test", "ppo_policy", "map_grasp")
 
 
 @dataclass
@@ -388,6 +389,7 @@ class EvalConfig:
     max_sim_time: float = 40.0
     push_test: bool = False
     ppo_policy: str | None = None
+    map_grasp: str = ""  # YAML overrides of MapGraspConfig (MethodContext.map_grasp)
     methods: list = field(default_factory=list)
     objects: list = field(default_factory=list)  # [EvalObject as dict]
     skipped_objects: list = field(default_factory=list)  # [{"file", "reason"}]: mesh files that did not import
@@ -397,7 +399,8 @@ class EvalConfig:
     def context(self) -> MethodContext:
         return MethodContext(weights=self.weights, ablation_weights=self.ablation_weights, tau=self.tau,
                              max_iterations=self.max_iterations, num_candidates=self.num_candidates,
-                             analytic_candidates=self.analytic_candidates, ppo_policy=self.ppo_policy)
+                             analytic_candidates=self.analytic_candidates, ppo_policy=self.ppo_policy,
+                             map_grasp=self.map_grasp)
 
     def as_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -413,7 +416,9 @@ def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
         return None
     old = json.loads(path.read_text())
     new = cfg.as_json()
-    diff = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in COMPARABLE if old.get(k) != new.get(k)]
+    defaults = EvalConfig().as_json()  # a field newer than the saved config has its default there
+    diff = [f"{k}: {old.get(k, defaults[k])!r} -> {new.get(k)!r}" for k in COMPARABLE
+            if old.get(k, defaults[k]) != new.get(k)]
     old_objects = {o["key"]: o for o in old.get("objects", [])}
     for o in new["objects"]:
         was = old_objects.get(o["key"])

@@ -6,8 +6,9 @@ From the object point cloud alone (world frame):
      and ring pads press the far side and the opposed thumb the near side;
   3. contact points are the cloud's extreme points along +-a at a grasp height 40% of the way down from
      the top (the upper part of the object, where a top-down hand reaches without touching the table);
-  4. IK (Drake InverseKinematics on a kinematic hand) places the four pads on those points, the palm
-     orientation within 25 deg of the template and the joints near a thumb-opposition pre-shape.
+  4. IK (`planning.contact_ik.ContactIK`: Drake InverseKinematics on a kinematic hand) places the four pads
+     on those points, the palm orientation within 25 deg of the template and the joints near a
+     thumb-opposition pre-shape.
 The result is the grasp state where the pads meet the surface; the sequencer adds the squeeze.
 
 Pre-shaping by size comes from the IK: wider objects open the fingers and thumb more.
@@ -17,12 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.inverse_kinematics import InverseKinematics
-from pydrake.solvers import SnoptSolver
 
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.planning.hand_kinematics import PadKinematics
+from adadex_drake.planning.contact_ik import ContactIK, ContactIKConfig, ContactIKError
 
 # Thumb-opposition pre-shape (rad) found by searching the thumb's range for the pose whose pad faces the
 # index/middle pads ~6 cm away: THJ5 0.78, THJ4 0.81, THJ2 -0.69.
@@ -50,13 +49,26 @@ class HeuristicGraspProposer:
     def __init__(self, *, table_top_z: float, config: HeuristicConfig | None = None):
         self.config = config or HeuristicConfig()
         self.table_top_z = table_top_z
-        self.kin = PadKinematics(shadow_hand_spec())
-        names = self.kin.spec.joint_names()
+        self.ik = ContactIK(shadow_hand_spec(), ContactIKConfig(pad_tolerance=self.config.pad_tolerance,
+                                                                orientation_tolerance=self.config.orientation_tolerance))
+        names = self.ik.spec.joint_names()
         self.j_nominal = np.zeros(22)
         for n, v in OPPOSITION_PRESHAPE.items():
             self.j_nominal[names.index(n)] = v
 
     def propose(self, points_W: np.ndarray) -> HandState:
+        """The grasp across the cloud's narrowest horizontal direction (the first of `hypotheses`)."""
+        return self.solve(self.hypotheses(points_W, yaw_offsets=(0.0,), height_fractions=(None,))[0])
+
+    def hypotheses(self, points_W: np.ndarray, *, yaw_offsets=(0.0,), height_fractions=(None,),
+                   both_sides: bool = False) -> list["ContactHypothesis"]:
+        """Thumb-opposition contact hypotheses on the cloud, before IK.
+
+        For each yaw offset (rad, about +z_W from the narrowest horizontal direction) and grasp height
+        fraction (None: the config's), the index / middle / ring pads go on the cloud's far extreme and the
+        thumb on the near one; `both_sides` adds the mirrored hypothesis (thumb on the far side). The first
+        hypothesis with offset 0 and the config's height is the heuristic's grasp.
+        """
         pts = np.asarray(points_W, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 16:
             raise GraspProposalError(f"need at least 16 object points, got {pts.shape}")
@@ -66,22 +78,39 @@ class HeuristicGraspProposer:
         c = pts.mean(axis=0)
         xy = pts[:, :2] - c[:2]
         evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))
-        a = np.array([*evecs[:, 0], 0.0])  # narrowest horizontal direction
+        a0 = np.array([*evecs[:, 0], 0.0])  # narrowest horizontal direction
         # Point the fingers away from the cameras' side (+x world) when ambiguous, for a consistent choice.
-        if a[0] < 0:
-            a = -a
+        if a0[0] < 0:
+            a0 = -a0
         top, bottom = pts[:, 2].max(), pts[:, 2].min()
-        z_g = max(top - cfg.grasp_height_fraction * (top - bottom), self.table_top_z + cfg.min_table_clearance)
+        out = []
+        for fraction in height_fractions:
+            f = cfg.grasp_height_fraction if fraction is None else float(fraction)
+            z_g = max(top - f * (top - bottom), self.table_top_z + cfg.min_table_clearance)
+            slab = pts[np.abs(pts[:, 2] - z_g) < 0.01]
+            if len(slab) < 8:
+                slab = pts
+            for yaw in yaw_offsets:
+                cy, sy = np.cos(yaw), np.sin(yaw)
+                a_yaw = np.array([cy * a0[0] - sy * a0[1], sy * a0[0] + cy * a0[1], 0.0])
+                for a in ((a_yaw, -a_yaw) if both_sides else (a_yaw,)):
+                    out.append(self._hypothesis(slab, c, a, z_g, f"yaw {np.rad2deg(yaw):+.0f} deg, height {f:.2f}"
+                                                + (", mirrored" if a is not a_yaw else "")))
+        return out
+
+    def _hypothesis(self, slab, c, a, z_g, label) -> "ContactHypothesis":
+        cfg = self.config
         x_axis = np.cross([0.0, 0.0, 1.0], a)  # x_P = y_P x z_P with y_P = +z_W, z_P = a
-        slab = pts[np.abs(pts[:, 2] - z_g) < 0.01]
-        if len(slab) < 8:
-            slab = pts
         proj = (slab - c) @ a
         lateral = (slab - c) @ x_axis
         far = self._extreme(slab, proj, lateral, +1)
         near = self._extreme(slab, proj, lateral, -1)
         R_WP = RotationMatrix(np.column_stack([x_axis, [0.0, 0.0, 1.0], a]))
-        return self._solve(R_WP, far, near, x_axis, z_g, c)
+        # Initial palm guess: above the grasp points, thumb-side knuckles over the near side.
+        p0 = np.array([*(0.5 * (far + near))[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * R_WP.matrix()[:, 2]
+        targets = {1: far + cfg.finger_spacing * x_axis, 2: far, 3: far - cfg.finger_spacing * x_axis, 5: near}
+        return ContactHypothesis(targets=targets, R_WP=R_WP,
+                                 initial=HandState.from_pose(RigidTransform(R_WP, p0), self.j_nominal), label=label)
 
     @staticmethod
     def _extreme(slab, proj, lateral, sign):
@@ -90,31 +119,21 @@ class HeuristicGraspProposer:
         p = proj[central] if central.sum() >= 3 else proj
         return sel[np.argmax(sign * p)]
 
-    def _solve(self, R_WP: RotationMatrix, far, near, x_axis, z_g, c) -> HandState:
-        cfg = self.config
-        kin = self.kin
-        # Initial palm guess: above the grasp points, thumb-side knuckles over the near side.
-        p0 = np.array([*(0.5 * (far + near))[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * R_WP.matrix()[:, 2]
-        s0 = HandState.from_pose(RigidTransform(R_WP, p0), self.j_nominal)
-        kin.set_state(s0)
-        ik = InverseKinematics(kin.plant, kin.context, with_joint_limits=True)
-        prog = ik.get_mutable_prog()
-        world = kin.plant.world_frame()
-        targets = {1: far + cfg.finger_spacing * x_axis, 2: far, 3: far - cfg.finger_spacing * x_axis, 5: near}
-        tol = np.full(3, cfg.pad_tolerance)
-        for pad, p in targets.items():
-            ik.AddPositionConstraint(kin.hand.pad_frame(pad), np.zeros(3), world, p - tol, p + tol)
-        ik.AddOrientationConstraint(world, R_WP, kin.hand.palm_body.body_frame(), RotationMatrix(),
-                                    cfg.orientation_tolerance)
-        q0 = kin.plant.GetPositions(kin.context)
-        w = np.full(len(q0), 1.0)
-        w[kin.hand.root_q_indices()] = 0.0
-        prog.AddQuadraticErrorCost(np.diag(w), q0, ik.q())
-        result = SnoptSolver().Solve(prog, q0)
-        q = result.GetSolution(ik.q())
-        ok = result.is_success() or all(c.evaluator().CheckSatisfied(result.GetSolution(c.variables()), 1e-3)
-                                         for c in prog.GetAllConstraints())
-        if not ok:
-            raise GraspProposalError(f"no thumb-opposition grasp reaches width {np.linalg.norm(far - near):.3f} m")
-        kin.plant.SetPositions(kin.context, q)
-        return kin.hand.get_hand_state(kin.context).clamped(kin.spec)
+    def solve(self, h: "ContactHypothesis") -> HandState:
+        """The hypothesis's grasp by IK (`ContactIK`); GraspProposalError if no configuration reaches it."""
+        try:
+            return self.ik.solve(h.targets, h.R_WP, h.initial)
+        except ContactIKError:
+            width = np.linalg.norm(h.targets[2] - h.targets[5])
+            raise GraspProposalError(f"no thumb-opposition grasp reaches width {width:.3f} m") from None
+
+
+@dataclass(frozen=True)
+class ContactHypothesis:
+    """Where the pads should touch (pad id -> point, W, m), the palm's template rotation R_WP, and the IK's
+    start (its joints the nominal pre-shape); `label` says how it was made."""
+
+    targets: dict
+    R_WP: RotationMatrix
+    initial: HandState
+    label: str = ""

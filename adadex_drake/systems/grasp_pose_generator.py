@@ -16,6 +16,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM
 from adadex_drake.systems.contact_map_generator import ContactMapGenerator
+from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
 from adadex_drake.systems.object_frame import (cloud_frame, cloud_to_C, content_digest, object_cloud_arrays,
                                                state_from_C)
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
@@ -143,18 +144,31 @@ class GraspPoseGeneratorSystem(LeafSystem):
 
 
 class LearnedGraspProposer(Diagram):
-    """The learned proposer: ContactMapGenerator -> GraspPoseGeneratorSystem, as one system.
+    """The learned proposer: ContactMapGenerator -> GraspPoseGeneratorSystem [-> MapGraspDecoderSystem].
+
+    Without `decoder` (the paper's regression): the pose generator's grasp is the target. With a
+    `MapGraspConfig`: the pose generator's grasps are coarse guesses, and `MapGraspDecoderSystem` reads
+    the grasp off the contact map's probabilities by IK (candidates ranked by the map).
 
     Input ports:
       object.point_cloud: PointCloud (world frame).
     Output ports:
-      target_grasp: s0 (29), world frame, NaN when there is none (`last_error` says why).
+      target_grasp: s0 (29), world frame, NaN when there is none (`proposal.error` says why).
       grasp_candidates: AbstractValue numpy (K, 29), world frame.
-      contact_map.labels: AbstractValue numpy int64 (N,), the predicted contact map (for display).
+      contact_map.labels: AbstractValue numpy int64 (N,), the contact map (the unconditional prediction's
+        argmax; with the decoder, the chosen grasp's map), for display.
+      proposal.error: AbstractValue str, only with the decoder (without it, `last_error`).
+      proposal: AbstractValue `MapGraspProposal` (ranked candidates, sources, scores), only with the decoder.
     """
 
     def __init__(self, contact_map_model: torch.nn.Module, pose_model: torch.nn.Module, *,
-                 num_candidates: int = 1, seed: int = 0, spec: HandSpec | None = None):
+                 num_candidates: int = 1, seed: int = 0, spec: HandSpec | None = None,
+                 decoder=None, table_top_z: float | None = None):
+        """
+        Args:
+          decoder: a `planning.map_grasp.MapGraspConfig`, or None (the regressed grasp).
+          table_top_z: the table's height in W (m); needed with a decoder.
+        """
         super().__init__()
         builder = DiagramBuilder()
         self.contact_map = builder.AddNamedSystem("contact_map", ContactMapGenerator(contact_map_model))
@@ -164,11 +178,29 @@ class LearnedGraspProposer(Diagram):
         builder.ExportInput(self.contact_map.get_point_cloud_input_port(), "object.point_cloud")
         builder.ConnectInput("object.point_cloud", self.pose_generator.get_point_cloud_input_port())
         builder.Connect(self.contact_map.get_labels_output_port(), self.pose_generator.get_contact_map_input_port())
-        builder.ExportOutput(self.pose_generator.get_target_output_port(), "target_grasp")
-        builder.ExportOutput(self.pose_generator.get_candidates_output_port(), "grasp_candidates")
-        builder.ExportOutput(self.contact_map.get_labels_output_port(), "contact_map.labels")
+        self.decoder = None
+        if decoder is None:
+            builder.ExportOutput(self.pose_generator.get_target_output_port(), "target_grasp")
+            builder.ExportOutput(self.pose_generator.get_candidates_output_port(), "grasp_candidates")
+            builder.ExportOutput(self.contact_map.get_labels_output_port(), "contact_map.labels")
+        else:
+            if table_top_z is None:
+                raise ValueError("LearnedGraspProposer: a decoder needs table_top_z")
+            self.decoder = builder.AddNamedSystem(
+                "map_decoder", MapGraspDecoderSystem(table_top_z=table_top_z, config=decoder))
+            builder.ConnectInput("object.point_cloud", self.decoder.get_point_cloud_input_port())
+            builder.Connect(self.contact_map.get_probabilities_output_port(),
+                            self.decoder.get_probabilities_input_port())
+            builder.Connect(self.pose_generator.get_candidates_output_port(),
+                            self.decoder.get_coarse_grasps_input_port())
+            builder.ExportOutput(self.decoder.get_target_output_port(), "target_grasp")
+            builder.ExportOutput(self.decoder.get_candidates_output_port(), "grasp_candidates")
+            builder.ExportOutput(self.decoder.get_labels_output_port(), "contact_map.labels")
+            builder.ExportOutput(self.decoder.get_error_output_port(), "proposal.error")
+            builder.ExportOutput(self.decoder.get_proposal_output_port(), "proposal")
         builder.BuildInto(self)
 
     @property
     def last_error(self) -> str:
+        """The pose generator's last error (the regression path; with the decoder read `proposal.error`)."""
         return self.pose_generator.last_error

@@ -1,0 +1,162 @@
+"""The first grasp decoded from a contact map: the contact IK, the map decoder, the ranked proposer and its
+LeafSystem (a diagram with fixed inputs; two contexts)."""
+
+import numpy as np
+import pytest
+import trimesh
+from pydrake.math import RotationMatrix
+from pydrake.systems.framework import DiagramBuilder
+
+from adadex_drake.hand.spec import NUM_PADS
+from adadex_drake.hand.state import HandState
+from adadex_drake.objects import get_object
+from adadex_drake.planning.contact_ik import ContactIK, ContactIKError
+from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
+from adadex_drake.planning.map_decoder import ContactMapDecoder, map_around_grasp
+from adadex_drake.planning.map_grasp import MapGraspConfig, MapGraspProposer
+from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
+from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
+
+TABLE_Z = 0.0
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A box's surface cloud resting on the table (W, m), the heuristic's grasp on it and its pad positions."""
+    mesh = get_object("box_01").mesh
+    pts, _ = trimesh.sample.sample_surface_even(mesh, 1024, seed=0)
+    pts = pts[pts[:, 2] > mesh.bounds[0, 2] + 1e-3] - [0.0, 0.0, mesh.bounds[0, 2]]  # the camera sees no bottom
+    heuristic = HeuristicGraspProposer(table_top_z=TABLE_Z)
+    grasp = heuristic.propose(pts)
+    ik = ContactIK()
+    ik.kin.set_state(grasp)
+    return pts, grasp, ik.kin.pad_positions()
+
+
+def _perturbed(s: HandState, dp, angle) -> HandState:
+    R = RotationMatrix.MakeZRotation(angle) @ s.X_AP().rotation()
+    q = R.ToQuaternion()
+    return HandState(s.p + np.asarray(dp), [q.w(), q.x(), q.y(), q.z()], s.j)
+
+
+def _one_hot_map(pts, pads, radius=0.01):
+    """Labels: each point within `radius` of pad k (1..5) gets k."""
+    labels = np.zeros(len(pts), np.int64)
+    for k in range(1, NUM_PADS):
+        labels[np.linalg.norm(pts - pads[k - 1], axis=1) < radius] = k
+    return labels
+
+
+def test_contact_ik_puts_the_pads_on_moved_targets_and_refuses_the_unreachable(scene):
+    pts, grasp, pads = scene
+    ik = ContactIK()
+    targets = {k: pads[k - 1] + [0.0, 0.0, -0.01] for k in (1, 2, 3, 5)}  # every contact 1 cm lower
+    s = ik.solve(targets, grasp.X_AP().rotation(), grasp)
+    ik.kin.set_state(s)
+    reached = ik.kin.pad_positions()
+    for k, p in targets.items():
+        assert np.abs(reached[k - 1] - p).max() <= ik.config.pad_tolerance + 1e-4
+    angle = (grasp.X_AP().rotation().inverse() @ s.X_AP().rotation()).ToAngleAxis().angle()
+    assert angle <= ik.config.orientation_tolerance + 1e-4
+    assert abs(s.p[2] - grasp.p[2] + 0.01) < 0.006  # the palm went down with the contacts
+    with pytest.raises(ContactIKError):
+        ik.solve({2: pads[1], 5: pads[1] + [1.0, 0.0, 0.0]}, grasp.X_AP().rotation(), grasp)  # 1 m apart
+    with pytest.raises(ValueError, match="pad id"):
+        ik.solve({7: pads[0]}, grasp.X_AP().rotation(), grasp)
+
+
+def test_the_decoder_brings_a_moved_grasp_back_onto_the_map_it_left(scene):
+    pts, grasp, pads = scene
+    labels = _one_hot_map(pts, pads)
+    decoder = ContactMapDecoder()
+    targets = decoder.targets(pts, labels)
+    assert set(targets) >= {2, 5}
+    start = _perturbed(grasp, [0.015, -0.01, 0.01], 0.1)
+    s = decoder.decode(pts, labels, start)
+    decoder.ik.kin.set_state(s)
+    reached = decoder.ik.kin.pad_positions()
+    decoder.ik.kin.set_state(start)
+    before = decoder.ik.kin.pad_positions()
+    for k, p in targets.items():
+        assert np.linalg.norm(reached[k - 1] - p) < 0.008 < np.linalg.norm(before[k - 1] - p)
+    with pytest.raises(ValueError, match="no pad region"):
+        decoder.decode(pts, np.zeros(len(pts), np.int64), start)
+    with pytest.raises(ValueError, match="labels for"):
+        decoder.targets(pts, labels[:10])
+
+
+def test_the_map_around_a_grasp_gives_each_pad_one_region_near_it(scene):
+    pts, grasp, pads = scene
+    probs = np.full((len(pts), NUM_PADS + 1), 0.5 / NUM_PADS)
+    probs[:, 0] = 0.5
+    probs[:, 2] = 0.3  # the model says "middle finger" everywhere ...
+    labels = map_around_grasp(pts, probs, pads, radius=0.03, min_probability=0.2)
+    assert set(np.unique(labels)) == {0, 2}  # ... but only near the grasp's middle finger
+    assert np.linalg.norm(pts[labels == 2] - pads[1], axis=1).max() <= 0.03
+    assert map_around_grasp(pts, probs, pads, min_probability=0.4).max() == 0  # too unsure: all free
+    with pytest.raises(ValueError, match="probabilities"):
+        map_around_grasp(pts, probs[:, :3], pads)
+
+
+def test_the_proposer_ranks_first_the_hypothesis_whose_contacts_the_map_marks(scene):
+    pts, grasp, _ = scene
+    proposer = MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(ranking="map"))
+    hyps = proposer.hypotheses.hypotheses(pts, yaw_offsets=tuple(np.deg2rad([0.0, 45.0, 90.0, 135.0])),
+                                          both_sides=True)
+    chosen = proposer.hypotheses.solve(hyps[3])  # yaw 45 deg, mirrored: not the heuristic's own grasp
+    probs = np.full((len(pts), NUM_PADS + 1), 0.01)
+    probs[:, 0] = 1.0 - 0.01 * NUM_PADS
+    labels = _one_hot_map(pts, proposer.pad_positions(chosen), radius=0.015)
+    probs[labels > 0] = 0.01
+    probs[labels > 0, labels[labels > 0]] = 1.0 - 0.01 * NUM_PADS
+    p = proposer.propose(pts, probs, np.zeros((0, 29)))
+    assert len(p.states_W) == 8 and not p.failures
+    assert np.all(np.diff(p.scores) <= 0)  # best first
+    assert "yaw +45 deg" in p.sources[0] and "mirrored" in p.sources[0]
+    np.testing.assert_allclose(p.states_W[0], chosen.to_vector(), atol=1e-9)
+    assert set(np.unique(p.labels)) - {0} <= {1, 2, 3, 5}  # the chosen grasp's map: its contact pads
+    in_order = MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(ranking="order"))
+    q = in_order.propose(pts, np.full_like(probs, 0.3), grasp.to_vector()[None])
+    assert q.sources[0] == "coarse grasp 0, decoded" and len(q.states_W) == 9
+    r = in_order.propose(pts, probs, grasp.to_vector()[None])  # no region around the coarse grasp's pads
+    assert len(r.states_W) == 8 and r.failures == ("coarse grasp 0: the map around it labels no pad",)
+    default = MapGraspProposer(table_top_z=TABLE_Z).propose(pts, probs, grasp.to_vector()[None])
+    assert default.sources[0] == "hypothesis yaw +0 deg, height 0.40"  # hypotheses first: the heuristic's
+    np.testing.assert_allclose(default.states_W[0], grasp.to_vector(), atol=1e-9)
+    with pytest.raises(ValueError, match="probabilities"):
+        proposer.propose(pts, probs[:10], np.zeros((0, 29)))
+    with pytest.raises(ValueError, match="MapGraspConfig.ranking"):
+        MapGraspConfig(ranking="best").validate()
+
+
+def test_the_system_keeps_each_contexts_proposal_and_reports_a_bad_cloud(scene):
+    pts, grasp, _ = scene
+    builder = DiagramBuilder()
+    system = builder.AddSystem(MapGraspDecoderSystem(table_top_z=TABLE_Z, config=MapGraspConfig(hypotheses=False)))
+    diagram = builder.Build()
+    probs = np.full((len(pts), NUM_PADS + 1), 0.3)
+
+    def context_for(cloud_pts, coarse):
+        root = diagram.CreateDefaultContext()
+        c = system.GetMyContextFromRoot(root)
+        system.get_point_cloud_input_port().FixValue(c, numpy_to_point_cloud(cloud_pts))
+        system.get_probabilities_input_port().FixValue(c, probs[:len(cloud_pts)])
+        system.get_coarse_grasps_input_port().FixValue(c, coarse)
+        return c
+
+    a = context_for(pts, grasp.to_vector()[None])
+    shifted = pts + [0.05, 0.0, 0.0]
+    b = context_for(shifted, HandState(grasp.p + [0.05, 0.0, 0.0], grasp.q, grasp.j).to_vector()[None])
+    ta = system.get_target_output_port().Eval(a).copy()
+    tb = system.get_target_output_port().Eval(b).copy()
+    np.testing.assert_allclose(tb[:3] - ta[:3], [0.05, 0.0, 0.0], atol=2e-3)  # each context its own grasp
+    np.testing.assert_array_equal(system.get_target_output_port().Eval(a), ta)  # interleaved: unchanged
+    alone = MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(hypotheses=False))
+    seen, _ = point_cloud_to_numpy(numpy_to_point_cloud(pts))  # the port's cloud: float32 points
+    np.testing.assert_allclose(ta, alone.propose(seen, probs, grasp.to_vector()[None]).states_W[0])
+    assert system.get_error_output_port().Eval(a) == ""
+    assert system.get_labels_output_port().Eval(a).shape == (len(pts),)
+    bad = context_for(pts[:5], grasp.to_vector()[None])
+    assert np.all(np.isnan(system.get_target_output_port().Eval(bad)))
+    assert "points" in system.get_error_output_port().Eval(bad)
+    assert system.get_candidates_output_port().Eval(bad).shape == (0, 29)
