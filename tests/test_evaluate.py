@@ -7,6 +7,7 @@ and needs no simulation.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -196,6 +197,16 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     scenario = load_scenario()
     open_loop = build_method("no-adaptation", ctx, scenario)
     assert open_loop.refinement is None and open_loop.proposer.GetOutputPort("target_grasp").size() == 29
+    assert open_loop.proposer.decoder is not None  # the grasp read off the contact map
+    assert open_loop.proposer.decoder.config.ranking == "hypotheses first"
+    regressed = build_method("ablation-regressed-pose", ctx, scenario)
+    assert regressed.proposer.decoder is None and not regressed.proposer.HasOutputPort("proposal.error")
+    tuned = build_method("no-adaptation", dataclasses.replace(ctx, map_grasp="{ranking: map, hypotheses: false}"),
+                         scenario)
+    assert (tuned.proposer.decoder.config.ranking, tuned.proposer.decoder.config.hypotheses) == \
+        ("map", False)
+    with pytest.raises(MethodError, match="map-grasp"):
+        check_method("no-adaptation", dataclasses.replace(ctx, map_grasp="ranking: best"))
     ada = build_method("adadexgrasp", ctx, scenario)
     assert isinstance(ada.refinement, GraspRefinement)
     assert (ada.refinement.config.tau, ada.refinement.config.max_iterations, ada.refinement.config.seed) == (0.6, 3, 5)

@@ -83,6 +83,10 @@ class MapGraspDecoderSystem(LeafSystem):
             "proposal", lambda: AbstractValue.Make(_empty_proposal()),
             lambda c, out: out.set_value(self.proposal(c)), prerequisites_of_calc=ticket)
 
+    @property
+    def config(self) -> MapGraspConfig:
+        return self._proposer.config
+
     # ---- port getters -------------------------------------------------------------------------------
     def get_point_cloud_input_port(self):
         return self._cloud
