@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from adadex_drake.atomic_io import write_text_atomic
-from adadex_drake.eval.protocol import COMPARABLE, TrialLog, still_skipped, write_json_atomic
+from adadex_drake.eval.protocol import COMPARABLE, TrialLog, comparable_settings, still_skipped, write_json_atomic
 
 __all__ = ["MergeError", "merge_evaluations"]
 
@@ -51,7 +51,9 @@ def merge_evaluations(out, sources) -> dict:
     base_dir, base, _ = loaded[0]
     objects, methods, trials, origin = {}, [], {}, {}
     for folder, cfg, records in loaded:
-        diff = [f"{k}: {base.get(k)!r} ({base_dir}) vs {cfg.get(k)!r}" for k in COMPARABLE if cfg.get(k) != base.get(k)]
+        base_settings, settings = comparable_settings(base), comparable_settings(cfg)
+        diff = [f"{k}: {base_settings[k]!r} ({base_dir}) vs {settings[k]!r}" for k in COMPARABLE
+                if settings[k] != base_settings[k]]
         if diff:
             raise MergeError(f"{folder} was run with other settings ({'; '.join(diff)}); its trials are not "
                              "comparable")

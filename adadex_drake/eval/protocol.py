@@ -408,6 +408,12 @@ class EvalConfig:
         return d
 
 
+def comparable_settings(saved: dict) -> dict:
+    """The `COMPARABLE` fields of a saved config.json; a field newer than the file has its default there."""
+    defaults = EvalConfig().as_json()
+    return {k: saved.get(k, defaults[k]) for k in COMPARABLE}
+
+
 def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
     """The saved config of `out` merged with `cfg`'s methods and objects; ValueError if they differ in a
     `COMPARABLE` field. None when `out` has no config yet."""
@@ -416,9 +422,8 @@ def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
         return None
     old = json.loads(path.read_text())
     new = cfg.as_json()
-    defaults = EvalConfig().as_json()  # a field newer than the saved config has its default there
-    diff = [f"{k}: {old.get(k, defaults[k])!r} -> {new.get(k)!r}" for k in COMPARABLE
-            if old.get(k, defaults[k]) != new.get(k)]
+    was, now = comparable_settings(old), comparable_settings(new)
+    diff = [f"{k}: {was[k]!r} -> {now[k]!r}" for k in COMPARABLE if was[k] != now[k]]
     old_objects = {o["key"]: o for o in old.get("objects", [])}
     for o in new["objects"]:
         was = old_objects.get(o["key"])
