@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     if "first_grasp" in result.extras:  # a proposer that ranks candidates: which one it chose
         fg = result.extras["first_grasp"]
         if fg["candidates"]:
-            print(f"first grasp: {fg['source']} (contact-map score {fg['score']:.2f}, best of {fg['candidates']})")
+            print(f"first grasp: {fg['source']} (first of {fg['candidates']} ranked candidates, contact-map "
+                  f"score {fg['score']:.2f})")
     print("stage timeline (s):")
     for stage, t in result.timeline:
         print(f"  {t:6.2f}  {stage}")

@@ -160,3 +160,27 @@ def test_the_system_keeps_each_contexts_proposal_and_reports_a_bad_cloud(scene):
     assert np.all(np.isnan(system.get_target_output_port().Eval(bad)))
     assert "points" in system.get_error_output_port().Eval(bad)
     assert system.get_candidates_output_port().Eval(bad).shape == (0, 29)
+
+
+def test_meshcat_shows_the_chosen_grasps_contact_map_and_the_ranked_candidates():
+    """The episode's first look draws the decoded proposer's map and one sphere per candidate (chosen first)."""
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.episode import _draw_candidates, _draw_predicted_contact_map
+    from adadex_drake.eval.methods import MethodContext, build_method
+    from adadex_drake.scenario import load_scenario
+    scenario = load_scenario(data="contact: point\n")
+    scenario.validate()
+    parts = build_method("no-adaptation", MethodContext(seed=0), scenario)
+    pipeline = MakeGraspPipeline(scenario, proposer=parts.proposer)
+    ctx = pipeline.diagram.CreateDefaultContext()
+    st_ctx = pipeline.station_context(ctx)
+    pipeline.station.place_object(st_ctx, np.random.default_rng(0))
+    meshcat = Meshcat(MeshcatParams(host="localhost"))
+    _draw_predicted_contact_map(meshcat, pipeline, ctx, pipeline.station, st_ctx)
+    _draw_candidates(meshcat, pipeline, ctx)
+    n = len(pipeline.proposer.GetOutputPort("grasp_candidates").Eval(pipeline.proposer.GetMyContextFromRoot(ctx)))
+    assert n >= 1 and meshcat.HasPath("/perception/predicted_contact_map")
+    assert all(meshcat.HasPath(f"/perception/candidates/{k}") for k in range(n))
+    assert not meshcat.HasPath(f"/perception/candidates/{n}")

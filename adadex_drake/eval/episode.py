@@ -91,6 +91,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
         meshcat.SetCameraPose([-0.45, 0.35, 0.45], [0.0, 0.0, 0.12])
         draw_cloud(meshcat, station, st_ctx)
         _draw_predicted_contact_map(meshcat, pipeline, ctx, station, st_ctx)
+        _draw_candidates(meshcat, pipeline, ctx)
         if record:
             meshcat.StartRecording(set_visualizations_while_recording=False)
 
@@ -227,6 +228,22 @@ def _draw_predicted_contact_map(meshcat: Meshcat, pipeline: GraspPipeline, ctx, 
     colours = np.array([PAD_COLOURS[int(k)] for k in labels])
     meshcat.SetObject("/perception/predicted_contact_map", numpy_to_point_cloud(xyz, colours),
                       point_size=0.005)
+
+
+def _draw_candidates(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
+    """The ranked candidate grasps of a proposer that has them: a sphere at each palm position, the chosen
+    (first) one green, the others grey (`/perception/candidates/<rank>`)."""
+    proposer = pipeline.proposer
+    if not proposer.HasOutputPort("grasp_candidates"):
+        return
+    candidates = np.asarray(proposer.GetOutputPort("grasp_candidates").Eval(proposer.GetMyContextFromRoot(ctx)))
+    for rank, s in enumerate(candidates):
+        if not np.all(np.isfinite(s)):
+            continue
+        path = f"/perception/candidates/{rank}"
+        colour = Rgba(0.1, 0.8, 0.2, 0.9) if rank == 0 else Rgba(0.6, 0.6, 0.6, 0.5)
+        meshcat.SetObject(path, Sphere(0.008 if rank == 0 else 0.005), colour)
+        meshcat.SetTransform(path, RigidTransform(s[:3]))
 
 
 def _draw_probability(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
