@@ -46,11 +46,12 @@ class GraspProposalError(RuntimeError):
 class HeuristicGraspProposer:
     """Proposes a grasp HandState (world frame) from an object point cloud."""
 
-    def __init__(self, *, table_top_z: float, config: HeuristicConfig | None = None):
+    def __init__(self, *, table_top_z: float, config: HeuristicConfig | None = None, ik: ContactIK | None = None):
+        """ik: a `ContactIK` to share (its tolerances then rule); default one built from the config's."""
         self.config = config or HeuristicConfig()
         self.table_top_z = table_top_z
-        self.ik = ContactIK(shadow_hand_spec(), ContactIKConfig(pad_tolerance=self.config.pad_tolerance,
-                                                                orientation_tolerance=self.config.orientation_tolerance))
+        self.ik = ik or ContactIK(shadow_hand_spec(), ContactIKConfig(
+            pad_tolerance=self.config.pad_tolerance, orientation_tolerance=self.config.orientation_tolerance))
         names = self.ik.spec.joint_names()
         self.j_nominal = np.zeros(22)
         for n, v in OPPOSITION_PRESHAPE.items():

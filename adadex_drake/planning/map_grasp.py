@@ -97,7 +97,7 @@ class MapGraspProposer:
     def __init__(self, *, table_top_z: float, config: MapGraspConfig | None = None):
         self.config = (config or MapGraspConfig()).validate()
         self.decoder = ContactMapDecoder(self.config.decoder)
-        self.hypotheses = HeuristicGraspProposer(table_top_z=table_top_z)
+        self.hypotheses = HeuristicGraspProposer(table_top_z=table_top_z, ik=self.decoder.ik)  # one kinematic plant
         self.kin = self.decoder.ik.kin
 
     def pad_positions(self, s: HandState) -> np.ndarray:
