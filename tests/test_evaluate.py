@@ -568,3 +568,32 @@ def test_retry_errors_reruns_only_the_trials_that_raised(heuristic_run, tmp_path
     assert after[1]["success"] == recs[1]["success"] and after[1]["seed"] == recs[1]["seed"]  # same trial again
     res = json.loads((out / "results.json").read_text())
     assert res["success"]["heuristic"]["seen"]["n"] == 2 and res["success"]["heuristic"]["seen"]["errors"] == 0
+
+
+def test_the_first_grasp_in_the_record_is_the_one_chosen_at_the_first_look():
+    """The proposal is a cache entry of the cloud; the record must keep what it was before the hand came
+    into view (an episode's later clouds show the hand and a moved object)."""
+    from adadex_drake.diagrams.pipeline import MakeGraspPipeline
+    from adadex_drake.eval.episode import PARK_POSITION_W, run_episode
+    from adadex_drake.eval.protocol import Trial
+    from adadex_drake.hand.model import chart_centred_on
+
+    trial = Trial("no-adaptation", "unseen_categories", "torus", "torus_00", "torus_00", 1.0, 0,
+                  trial_seed(0, "torus_00", 0))
+    scenario = _scenario_for(TrialTask(trial, "contact: point\n", MethodContext()))
+    parts = build_method("no-adaptation", MethodContext(seed=trial.seed), scenario)
+    result = run_episode(scenario, pipeline=MakeGraspPipeline(scenario, proposer=parts.proposer), max_sim_time=3.0,
+                         log=lambda *a: None)
+    again = build_method("no-adaptation", MethodContext(seed=trial.seed), scenario).proposer  # a fresh system
+    pipeline = MakeGraspPipeline(scenario, proposer=again)
+    ctx = pipeline.diagram.CreateDefaultContext()
+    st_ctx = pipeline.station_context(ctx)
+    pipeline.station.place_object(st_ctx, np.random.default_rng(scenario.seed))
+    park = HandState(PARK_POSITION_W, [1, 0, 0, 0], np.zeros(22))
+    pipeline.station.hand.set_hand_state(pipeline.station.plant_context(st_ctx), park)
+    pipeline.station.set_root_chart(st_ctx, chart_centred_on(park))
+    first = pipeline.proposer.GetOutputPort("proposal").Eval(pipeline.proposer.GetMyContextFromRoot(ctx))
+    recorded = result.extras["first_grasp"]
+    assert recorded["source"] == first.sources[0] and recorded["candidates"] == len(first.states_W)
+    assert recorded["source"].endswith("outer wall")  # the ring is pinched at its tube
+    np.testing.assert_allclose(result.target.to_vector(), first.states_W[0], atol=1e-9)

@@ -184,3 +184,39 @@ def test_meshcat_shows_the_chosen_grasps_contact_map_and_the_ranked_candidates()
     assert n >= 1 and meshcat.HasPath("/perception/predicted_contact_map")
     assert all(meshcat.HasPath(f"/perception/candidates/{k}") for k in range(n))
     assert not meshcat.HasPath(f"/perception/candidates/{n}")
+
+
+def _resting_cloud(name: str, n: int = 1500) -> np.ndarray:
+    """An object's surface cloud on the table (W, m), without its underside (the camera sees no bottom)."""
+    mesh = get_object(name).mesh
+    pts, _ = trimesh.sample.sample_surface_even(mesh, n, seed=0)
+    return pts[pts[:, 2] > mesh.bounds[0, 2] + 1e-3] - [0.0, 0.0, mesh.bounds[0, 2]]
+
+
+def test_outer_wall_pinches_a_rings_tube_and_leaves_a_solid_object_whole(scene):
+    heuristic = HeuristicGraspProposer(table_top_z=TABLE_Z)
+    box = scene[0]
+    whole = heuristic.hypotheses(box, both_sides=True)
+    walls = heuristic.hypotheses(box, both_sides=True, outer_wall=True)
+    assert all(h.label.endswith(", whole") for h in walls)  # the top face closes the box: no opening
+    for a, b in zip(whole, walls):
+        assert all(np.array_equal(a.targets[k], b.targets[k]) for k in a.targets)
+
+    ring = _resting_cloud("torus_00")
+    r_xy = lambda p: float(np.linalg.norm(np.asarray(p)[:2] - ring[:, :2].mean(axis=0)))  # noqa: E731
+    r_in, r_out = min(r_xy(p) for p in ring), max(r_xy(p) for p in ring)  # the hole's and the ring's radii
+    for h in heuristic.hypotheses(ring, yaw_offsets=(0.0, np.pi / 2), both_sides=True, outer_wall=True):
+        assert h.label.endswith(", outer wall")
+        # fingers on the outside of the tube, the thumb on its inside at the hole: a pinch across the tube
+        assert r_xy(h.targets[2]) > r_out - 0.005 and r_xy(h.targets[5]) < r_in + 0.005
+        assert np.linalg.norm(h.targets[2] - h.targets[5]) < (r_out - r_in) + 0.01
+    # The ring is wider than the hand wraps: the first grasp pinches its tube, the thumb in the hole.
+    proposer = MapGraspProposer(table_top_z=TABLE_Z)
+    p = proposer.propose(ring, np.full((len(ring), NUM_PADS + 1), 1.0 / (NUM_PADS + 1)), np.zeros((0, 29)))
+    assert p.sources[0].endswith("mirrored, outer wall") and "height 0.15" in p.sources[0]
+    thumb, middle = proposer.pad_positions(HandState.from_vector(p.states_W[0]))[[4, 1]]
+    assert r_xy(thumb) < r_in + 0.01 and r_xy(middle) > r_out - 0.01  # the IK put the pads there
+    assert sum(s.endswith("outer wall") for s in p.sources) == 8 and len(p.states_W) == 16
+    no_walls = MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(outer_wall=False))
+    assert no_walls.propose(ring, np.full_like(np.zeros((len(ring), NUM_PADS + 1)), 1.0 / 7),
+                            np.zeros((0, 29))).sources[0] == "hypothesis yaw +0 deg, height 0.40"

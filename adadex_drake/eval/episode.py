@@ -82,6 +82,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     target_vec = pipeline.proposer.GetOutputPort("target_grasp").Eval(pipeline.proposer.GetMyContextFromRoot(ctx))
     target = HandState.from_vector(target_vec) if np.all(np.isfinite(target_vec)) else None
     proposer_error = proposer_failure(pipeline.proposer, target, ctx)
+    # Read now: the proposal is a cache entry of the cloud, which changes once the hand is in view.
+    first_grasp = first_grasp_extras(pipeline.proposer, ctx)
     if target is not None:
         # Turn the parked hand to the grasp orientation and centre the root chart there (see hand.model).
         station.hand.set_hand_state(pc, HandState(PARK_POSITION_W, target.q, np.zeros(22)))
@@ -147,7 +149,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
                          target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall,
                                                 "proposer_error": proposer_error,
-                                                **first_grasp_extras(pipeline.proposer, ctx),
+                                                **first_grasp,
                                                 **refinement_extras(pipeline, ctx)})
 
 

@@ -37,6 +37,7 @@ class HeuristicConfig:
     pad_tolerance: float = 0.004  # m, IK box tolerance on each pad position
     orientation_tolerance: float = np.deg2rad(25.0)
     finger_spacing: float = 0.02  # m, spacing of the finger contacts along x_P (the knuckles are 22 mm apart)
+    min_opening: float = 0.025  # m, the shortest empty stretch along the grasp line that a thumb can go into
 
 
 class GraspProposalError(RuntimeError):
@@ -62,13 +63,19 @@ class HeuristicGraspProposer:
         return self.solve(self.hypotheses(points_W, yaw_offsets=(0.0,), height_fractions=(None,))[0])
 
     def hypotheses(self, points_W: np.ndarray, *, yaw_offsets=(0.0,), height_fractions=(None,),
-                   both_sides: bool = False) -> list["ContactHypothesis"]:
+                   both_sides: bool = False, outer_wall: bool = False) -> list["ContactHypothesis"]:
         """Thumb-opposition contact hypotheses on the cloud, before IK.
 
         For each yaw offset (rad, about +z_W from the narrowest horizontal direction) and grasp height
         fraction (None: the config's), the index / middle / ring pads go on the cloud's far extreme and the
         thumb on the near one; `both_sides` adds the mirrored hypothesis (thumb on the far side). The first
         hypothesis with offset 0 and the config's height is the heuristic's grasp.
+
+        `outer_wall`: the thumb goes instead on the inner side of the outermost wall along the grasp line,
+        a pinch of a bowl's rim or a ring's tube: going inwards from the far extreme, the first empty
+        stretch of at least `min_opening` in the cloud, if nothing of the cloud lies above its middle (an
+        opening; a solid object's top face would). Where there is no such opening the hypothesis is the
+        whole-object one, and its label says "whole".
         """
         pts = np.asarray(points_W, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 16:
@@ -96,22 +103,41 @@ class HeuristicGraspProposer:
                 a_yaw = np.array([cy * a0[0] - sy * a0[1], sy * a0[0] + cy * a0[1], 0.0])
                 for a in ((a_yaw, -a_yaw) if both_sides else (a_yaw,)):
                     out.append(self._hypothesis(slab, c, a, z_g, f"yaw {np.rad2deg(yaw):+.0f} deg, height {f:.2f}"
-                                                + (", mirrored" if a is not a_yaw else "")))
+                                                + (", mirrored" if a is not a_yaw else ""), pts if outer_wall else None))
         return out
 
-    def _hypothesis(self, slab, c, a, z_g, label) -> "ContactHypothesis":
+    def _hypothesis(self, slab, c, a, z_g, label, cloud=None) -> "ContactHypothesis":
+        """cloud: the whole cloud, to look for an outer wall (None: the whole-object hypothesis)."""
         cfg = self.config
         x_axis = np.cross([0.0, 0.0, 1.0], a)  # x_P = y_P x z_P with y_P = +z_W, z_P = a
         proj = (slab - c) @ a
         lateral = (slab - c) @ x_axis
         far = self._extreme(slab, proj, lateral, +1)
         near = self._extreme(slab, proj, lateral, -1)
+        if cloud is not None:
+            inner = self._outer_wall_inside(cloud, slab, c, a, z_g, proj, lateral)
+            label += ", whole" if inner is None else ", outer wall"
+            near = near if inner is None else inner
         R_WP = RotationMatrix(np.column_stack([x_axis, [0.0, 0.0, 1.0], a]))
         # Initial palm guess: above the grasp points, thumb-side knuckles over the near side.
         p0 = np.array([*(0.5 * (far + near))[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * R_WP.matrix()[:, 2]
         targets = {1: far + cfg.finger_spacing * x_axis, 2: far, 3: far - cfg.finger_spacing * x_axis, 5: near}
         return ContactHypothesis(targets=targets, R_WP=R_WP,
                                  initial=HandState.from_pose(RigidTransform(R_WP, p0), self.j_nominal), label=label)
+
+    def _outer_wall_inside(self, cloud, slab, c, a, z_g, proj, lateral):
+        """The innermost cloud point of the outermost wall along +a, None without an opening behind it."""
+        central = np.abs(lateral) < 0.015
+        sel, p = (slab[central], proj[central]) if central.sum() >= 3 else (slab, proj)
+        order = np.argsort(-p)
+        gaps = -np.diff(p[order])
+        cut = np.flatnonzero(gaps >= self.config.min_opening)
+        if len(cut) == 0:
+            return None
+        i = order[cut[0]]
+        mid = c[:2] + a[:2] * (p[i] - 0.5 * gaps[cut[0]])
+        above = (np.linalg.norm(cloud[:, :2] - mid, axis=1) < 0.01) & (cloud[:, 2] > z_g + 0.005)
+        return None if above.sum() >= 3 else sel[i]
 
     @staticmethod
     def _extreme(slab, proj, lateral, sign):

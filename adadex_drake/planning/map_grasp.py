@@ -7,7 +7,8 @@ contact). `MapGraspProposer.propose` turns it into ranked grasps:
    (`map_decoder.map_around_grasp`, then `ContactMapDecoder`: its pads moved onto the regions the map
    gives them near where they were), and, with `hypotheses`, the thumb-opposition contact hypotheses on
    the cloud (`HeuristicGraspProposer.hypotheses`: index / middle / ring against the thumb across several
-   horizontal directions), each placed by the same IK;
+   horizontal directions, the whole object or, with `outer_wall`, the outermost wall of an open object
+   with the thumb inside: a bowl's rim, a ring's tube), each placed by the same IK;
 2. each decoded grasp is scored by the map: the sum over its contact pads k of log p_k at the cloud point
    nearest the pad (how strongly the model says "pad k touches here");
 3. the grasps come out best first (`ranking: map`), in the order they were made (`ranking: order`), or
@@ -54,6 +55,13 @@ class MapGraspConfig:
     hypotheses: bool = True
     #: their horizontal directions, degrees from the cloud's narrowest one; both thumb sides of each.
     yaw_offsets_deg: List[float] = field(default_factory=_default_yaws)
+    #: add the outer-wall pinches (`HeuristicGraspProposer.hypotheses(outer_wall=True)`): the thumb inside
+    #: an opening (a bowl's rim, a ring's hole), at `wall_height_fraction` below the top.
+    outer_wall: bool = True
+    wall_height_fraction: float = 0.15
+    #: objects wider than this across the narrowest direction (m; the first hypothesis's thumb-to-middle
+    #: distance) are pinched at a wall first, where they have one: the hand wraps narrower ones whole.
+    max_wrap_width: float = 0.095
     #: each hypothesis's grasp is then a coarse grasp too: decoded through the map around it.
     refine_hypotheses: bool = False
     #: "map": best map score first; "order": as made (coarse grasps first, then the hypotheses);
@@ -64,6 +72,9 @@ class MapGraspConfig:
     decoder: MapDecoderConfig = field(default_factory=MapDecoderConfig)
 
     def validate(self) -> "MapGraspConfig":
+        if not (0 < self.wall_height_fraction < 1 and self.max_wrap_width > 0):
+            raise ValueError(f"MapGraspConfig: wall_height_fraction must be in (0, 1) and max_wrap_width > 0, got "
+                             f"{self.wall_height_fraction}, {self.max_wrap_width}")
         if not (self.region_radius > 0 and 0 <= self.min_probability <= 1):
             raise ValueError(f"MapGraspConfig: region_radius must be > 0 and min_probability in [0, 1], got "
                              f"{self.region_radius}, {self.min_probability}")
@@ -117,6 +128,25 @@ class MapGraspProposer:
         idx = tree.query(pos)[1]
         return float(sum(np.log(max(float(probabilities[idx[k - 1], k]), _LOG_FLOOR)) for k in pads))
 
+    def ordered_hypotheses(self, xyz_W: np.ndarray) -> list:
+        """The contact hypotheses in their fixed order (`ContactHypothesis` list; GraspProposalError for a
+        cloud they cannot use): the whole-object ones (the config's directions, both thumb sides), and with
+        `outer_wall` the pinches of the outermost walls that have an opening behind them (mirrored sides
+        first: on development scenes they lifted 29 of 32 times against 15, docs/first_grasp.md). The
+        pinches lead when the whole-object grasp is wider than `max_wrap_width`."""
+        cfg = self.config
+        yaws = tuple(np.deg2rad(cfg.yaw_offsets_deg))
+        whole = self.hypotheses.hypotheses(xyz_W, yaw_offsets=yaws, both_sides=True)
+        if not cfg.outer_wall:
+            return whole
+        walls = [h for h in self.hypotheses.hypotheses(xyz_W, yaw_offsets=yaws, both_sides=True, outer_wall=True,
+                                                       height_fractions=(cfg.wall_height_fraction,))
+                 if h.label.endswith("outer wall")]
+        walls.sort(key=lambda h: "mirrored" not in h.label)  # stable: the directions' order within each side
+        t = whole[0].targets
+        too_wide = np.linalg.norm(np.asarray(t[2]) - np.asarray(t[5])) > cfg.max_wrap_width
+        return walls + whole if too_wide else whole + walls
+
     def propose(self, xyz_W: np.ndarray, probabilities: np.ndarray, coarse_W: np.ndarray) -> MapGraspProposal:
         """Ranked grasps for a cloud (N, 3), its pad probabilities (N, 7) and coarse grasps (K, 29), all in W.
 
@@ -160,8 +190,7 @@ class MapGraspProposer:
                 add(*out, f"coarse grasp {i}, decoded", False)
         if cfg.hypotheses:
             try:
-                hyps = self.hypotheses.hypotheses(xyz, yaw_offsets=tuple(np.deg2rad(cfg.yaw_offsets_deg)),
-                                                  both_sides=True)
+                hyps = self.ordered_hypotheses(xyz)
             except GraspProposalError as e:
                 hyps = []
                 failures.append(f"hypotheses: {e}")
