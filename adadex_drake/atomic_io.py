@@ -1,10 +1,12 @@
 """Atomic file writes: a temporary file beside the target, fsynced, then `os.replace`d into place.
 
 A reader never sees a half-written file, and a crash leaves the previous version (or nothing) behind.
-Used by the data engine's reports, checkpoints, training state and the evaluation's results.
+Used by the data engine's reports, checkpoints, training state and the evaluation's results. JSON is
+written strict (`json_safe`: NaN and infinities become null, numpy and torch values plain Python).
 """
 
 import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
@@ -41,8 +43,28 @@ def write_text_atomic(path, text: str) -> Path:
     return write_bytes_atomic(path, text.encode())
 
 
+def json_safe(x):
+    """Plain, strict-JSON data from `x`, recursively: NaN / inf -> None, tuples -> lists, dict keys -> str,
+    numpy arrays and scalars and torch tensors -> Python numbers and lists, str subclasses -> str."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if hasattr(x, "detach"):  # a torch tensor (torch is not imported here)
+        x = x.detach().cpu()
+    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):  # numpy / torch arrays and scalars
+        return json_safe(x.tolist())
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, str) and type(x) is not str:  # e.g. torch's TorchVersion
+        return str(x)
+    return x
+
+
 def write_json_atomic(path, obj, **dump_kw) -> Path:
-    return write_text_atomic(path, json.dumps(obj, **{"indent": 2, **dump_kw}) + "\n")
+    """`obj` through `json_safe` as indented, strict JSON (dump_kw: more `json.dumps` options)."""
+    text = json.dumps(json_safe(obj), **{"indent": 2, **dump_kw, "allow_nan": False})
+    return write_text_atomic(path, text + "\n")
 
 
 def save_figure_atomic(fig, path, dpi: int = 110) -> Path:

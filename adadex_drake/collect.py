@@ -13,7 +13,6 @@ import argparse
 import sys
 
 import numpy as np
-
 from tqdm import tqdm
 
 from adadex_drake.data.collector import load_collect_config, plan_tasks, provenance, run_tasks
@@ -69,7 +68,8 @@ def _run(argv) -> int:
         successes = int(rows["success"].sum())
     print(f"{len(objects)} objects, {len(tasks)} shards: {len(done)} already done, {len(todo)} to collect "
           f"({args.contact} contact, {args.workers if not args.ray else 'ray'} workers, seed {args.seed})")
-    bar = tqdm(total=len(tasks) * config.attempts_per_shard, initial=len(done) * config.attempts_per_shard, unit="attempt", smoothing=0.1)
+    bar = tqdm(total=len(tasks) * config.attempts_per_shard, initial=len(done) * config.attempts_per_shard,
+               unit="attempt", smoothing=0.1)
     try:
         for s in run_tasks(todo, workers=args.workers, ray_address=args.ray):
             attempts += s.attempts

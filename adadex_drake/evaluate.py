@@ -139,10 +139,20 @@ def _run(argv) -> int:
     from pydrake.common.yaml import yaml_dump_typed
     from tqdm import tqdm
 
+    from adadex_drake.atomic_io import write_json_atomic
     from adadex_drake.eval.methods import MethodError, check_method
-    from adadex_drake.eval.protocol import (EvalConfig, TrialLog, TrialTask, check_resumable, error_text,
-                                            has_error, merged_config, plan_trials, resolve_objects, run_trials,
-                                            write_json_atomic)
+    from adadex_drake.eval.protocol import (
+        EvalConfig,
+        TrialLog,
+        TrialTask,
+        check_resumable,
+        error_text,
+        has_error,
+        merged_config,
+        plan_trials,
+        resolve_objects,
+        run_trials,
+    )
     from adadex_drake.eval.report import write_report
     from adadex_drake.objects import MeshImportError
     from adadex_drake.objects.registry import UnknownObjectError

@@ -3,7 +3,7 @@
     python -m adadex_drake.hardware_sim --lcm-url 'udpm://239.255.76.67:7667?ttl=0'   # then, elsewhere:
     python -m adadex_drake.simulate --hardware --lcm-url 'udpm://239.255.76.67:7667?ttl=0' --method heuristic
 
-It runs `MakeGraspStation(scenario, hardware=False)` and speaks exactly what a real robot's driver
+It runs `MakeGraspStation(scenario)` and speaks exactly what a real robot's driver
 bridge must speak (see docs/hardware.md): it subscribes to the hand and root commands and publishes the
 hand status, root status and tactile status at the scenario's `hardware.*_period` rates, and one
 world-frame `lcmt_point_cloud` per camera (raw, table and all: the controller segments it) every
@@ -14,7 +14,8 @@ episode like the in-process simulation does.
 The scene is set up like `eval.episode.run_episode`: the object placed from `--seed`, the hand parked at
 `PARK_POSITION_W`. Physics is frozen until the first complete command arrives (status keeps flowing,
 stamped with the robot's wall clock; the frozen scene's clouds, rendered once, are re-sent every
-0.5 s), so a controller started later sees the same first point cloud as the in-process episode; then the simulation runs paced at `--realtime-rate` (1.0: real time, which
+0.5 s), so a controller started later sees the same first point cloud as the in-process episode; then the
+simulation runs paced at `--realtime-rate` (1.0: real time, which
 keeps the controller's and the robot's timelines in lockstep). It exits when no command has arrived
 for `--idle-exit` seconds after the controller started, or after `--max-time` simulated seconds.
 
@@ -182,8 +183,8 @@ class StandInRobot:
 
     def _recentre_chart(self):
         """Keeps the plant's root chart within 20 deg of the commanded orientation (see hand.model)."""
-        from pydrake.math import RigidTransform, RotationMatrix
         from pydrake.common.eigen_geometry import Quaternion
+        from pydrake.math import RigidTransform, RotationMatrix
 
         np = self.np
         s_d = self.hold.get_desired_state_output_port().Eval(self.hold.GetMyContextFromRoot(self.context))
@@ -207,8 +208,10 @@ class StandInRobot:
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, time_us]))
         sent = []
         for cam, to_cloud, sensor in self._cameras:
-            cloud = to_cloud.point_cloud_output_port().Eval(self.station.GetSubsystemContext(to_cloud, self.station_context))
-            X_WC = sensor.body_pose_in_world_output_port().Eval(self.station.GetSubsystemContext(sensor, self.station_context))
+            cloud = to_cloud.point_cloud_output_port().Eval(
+                self.station.GetSubsystemContext(to_cloud, self.station_context))
+            X_WC = sensor.body_pose_in_world_output_port().Eval(
+                self.station.GetSubsystemContext(sensor, self.station_context))
             xyz, rgb = point_cloud_to_numpy(cloud)
             finite = np.all(np.isfinite(xyz), axis=1)
             xyz, rgb = xyz[finite], rgb[finite]

@@ -75,8 +75,8 @@ class Scenario:
     point_cloud: PointCloudConfig = field(default_factory=PointCloudConfig)
     tactile: TactileConfig = field(default_factory=TactileConfig)
     sequencer: SequencerConfig = field(default_factory=SequencerConfig)
-    #: The LCM hardware interface (channels, rates, safety limits); used by `MakeGraspStation(...,
-    #: hardware=True)` and `python -m adadex_drake.hardware_sim`. See `assets/scenarios/hardware.yaml`.
+    #: The LCM hardware interface (channels, rates, safety limits); used by `MakeHardwareStation(...)`
+    #: and `python -m adadex_drake.hardware_sim`. See `assets/scenarios/hardware.yaml`.
     hardware: HardwareConfig = field(default_factory=HardwareConfig)
 
     def validate(self) -> "Scenario":

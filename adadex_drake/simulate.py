@@ -1,14 +1,14 @@
 """Run one grasp episode in the Drake grasp station.
 
     python -m adadex_drake.simulate                       # box_00, learned closed loop (shipped weights)
-    python -m adadex_drake.simulate --method heuristic    # any method of `python -m adadex_drake.evaluate --list-methods`
+    python -m adadex_drake.simulate --method heuristic    # any method of `evaluate --list-methods`
     python -m adadex_drake.simulate --object cylinder_03 --seed 4 --contact point
     python -m adadex_drake.simulate --object my_mug.obj --scale 0.001 --meshcat
     python -m adadex_drake.simulate --record episode.html
     python -m adadex_drake.simulate --list-objects
     python -m adadex_drake.simulate --hardware --lcm-url URL --method heuristic   # a robot over LCM
 
-With --hardware the same pipeline drives `MakeGraspStation(scenario, hardware=True)`: a real hand (see
+With --hardware the same pipeline drives `MakeHardwareStation(scenario)`: a real hand (see
 docs/hardware.md) or the stand-in `python -m adadex_drake.hardware_sim --lcm-url URL` started first.
 The object, seed and contact flags then describe nothing the controller simulates (the robot side owns
 the scene); --seed still seeds the method.
@@ -39,7 +39,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--push-test", action="store_true",
                    help="after the hold, push the object with 1 g along +-x, +-y, +-z (stricter peer protocol)")
     p.add_argument("--list-objects", action="store_true", help="print split, category, name of every object")
-    p.add_argument("--method", default="adadexgrasp", help="grasp method (default adadexgrasp: the learned closed loop)")
+    p.add_argument("--method", default="adadexgrasp",
+                   help="grasp method (default adadexgrasp: the learned closed loop)")
     p.add_argument("--weights", default=None, help="folder of trained models (default: the shipped weights)")
     p.add_argument("--max-sim-time", type=float, default=40.0, help="s; five re-grasps need ~30 s")
     p.add_argument("--hardware", action="store_true",
@@ -81,24 +82,23 @@ def main(argv: list[str] | None = None) -> int:
     from adadex_drake.eval.episode import run_episode
 
     print(f"object {scenario.object} (scale {scenario.object_scale}), contact {scenario.contact}, seed {scenario.seed}")
-    from adadex_drake.objects import MeshImportError, MissingDependencyError
-    from adadex_drake.objects.registry import UnknownObjectError
-
     from adadex_drake.diagrams.pipeline import MakeGraspPipeline
     from adadex_drake.eval.hardware_episode import HardwareEpisodeError
     from adadex_drake.eval.methods import MethodContext, MethodError, build_method
-    from adadex_drake.systems.hardware_safety import HardwareStartupError
     from adadex_drake.models.checkpoints import CheckpointError
+    from adadex_drake.objects import MeshImportError, MissingDependencyError
+    from adadex_drake.objects.registry import UnknownObjectError
+    from adadex_drake.systems.hardware_safety import HardwareStartupError
 
     try:
         parts = build_method(args.method, MethodContext(weights=args.weights, seed=args.seed), scenario)
         if args.hardware:
-            from adadex_drake.diagrams.station import MakeGraspStation
+            from adadex_drake.diagrams.hardware_station import MakeHardwareStation
             from adadex_drake.eval.hardware_episode import run_hardware_episode
 
             if args.push_test:
                 raise NotImplementedError("--push-test pushes the simulated object; it has no meaning with --hardware")
-            station = MakeGraspStation(scenario, meshcat, hardware=True)
+            station = MakeHardwareStation(scenario, meshcat)
             pipeline = MakeGraspPipeline(scenario, meshcat, proposer=parts.proposer, refinement=parts.refinement,
                                          station=station)
             print(f"method {args.method} on hardware over LCM {station.lcm_url}", flush=True)

@@ -126,7 +126,8 @@ def main(argv=None) -> int:
     tasks = [(o, k, args.seed, args.weights) for k in range(args.placements) for o in objects if (o, k) not in done]
     print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
     run_scenes(_task, tasks, args.out, workers=args.workers, describe=lambda row: (
-        f"{row['object']} #{row['placement']}: " + "".join("1" if c.get("success") else "0" for c in row["candidates"])))
+        f"{row['object']} #{row['placement']}: "
+        + "".join("1" if c.get("success") else "0" for c in row["candidates"])))
     return 0
 
 

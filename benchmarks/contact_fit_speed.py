@@ -41,7 +41,8 @@ def main(argv=None) -> int:
     guess[:3] += [0.02, 0.0, 0.0]
     guess[7:] += 0.1
     cfg = fitter.config
-    print(f"{args.object}: {int((labels > 0).sum())} labelled points, pads {sorted(int(k) for k in set(labels[labels > 0]))}; "
+    pads = sorted(int(k) for k in set(labels[labels > 0]))
+    print(f"{args.object}: {int((labels > 0).sum())} labelled points, pads {pads}; "
           f"{cfg.particles_per_guess} particles per guess, {cfg.synthesis.num_steps} steps")
     print(f"{'guesses':>8}{'particles':>10}{'s per fit':>11}{'ms per step':>13}{'pad error cm':>14}")
     for g in (1, 2, 4):

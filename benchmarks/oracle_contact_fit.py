@@ -36,8 +36,8 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
               fit_config_yaml: str = "", decoder: str = "fit") -> dict:
     import torch
 
-    from adadex_drake.data.collector import collection_sequencer, shard_seed
     from adadex_drake.data.candidates import PerturbationConfig, perturb, states_to_world
+    from adadex_drake.data.collector import collection_sequencer, shard_seed
     from adadex_drake.data.executor import AttemptExecutor, Unreachable
     from adadex_drake.data.synthesis import GraspSynthesizer
     from adadex_drake.hand.state import HandState

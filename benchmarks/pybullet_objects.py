@@ -68,7 +68,8 @@ def main(argv=None) -> int:
             scales[name] = scale
     if not args.bake:
         (args.out / "scales.json").write_text(json.dumps(scales, indent=1, sort_keys=True))
-    print(f"{len(urdfs) - len(missing)} meshes -> {args.out}" + (f"; not found: {', '.join(missing)}" if missing else ""))
+    print(f"{len(urdfs) - len(missing)} meshes -> {args.out}"
+          + (f"; not found: {', '.join(missing)}" if missing else ""))
     return 0
 
 

@@ -8,16 +8,16 @@ import json
 import numpy as np
 import pytest
 import torch
+from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource
-from pydrake.common.value import AbstractValue
 
 from adadex_drake.eval.baselines import pads_in_contact
 from adadex_drake.eval.diffuser_baseline import DiffuserGraspProposer, EvaluatorGradientCorrector, EvaluatorJudge
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.models.bps import (TACTILE_DIM, basis_points, bps_encode, bps_encode_numpy, tactile_features)
+from adadex_drake.models.bps import TACTILE_DIM, basis_points, bps_encode, bps_encode_numpy, tactile_features
 from adadex_drake.models.checkpoints import CheckpointError, load_checkpoint, save_checkpoint
 from adadex_drake.models.diffuser import BPSGraspDiffuser, BPSGraspEvaluator
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS

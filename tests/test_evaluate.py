@@ -18,11 +18,24 @@ import numpy as np
 import pytest
 import torch
 
-from adadex_drake.eval.baselines import (FLEXION_JOINTS, ContactCountJudge, MoveCloserCorrector, ResampleCorrector,
-                                         dense_p_vt, pads_in_contact)
+from adadex_drake.eval.baselines import (
+    FLEXION_JOINTS,
+    ContactCountJudge,
+    MoveCloserCorrector,
+    ResampleCorrector,
+    dense_p_vt,
+    pads_in_contact,
+)
 from adadex_drake.eval.methods import METHODS, MethodContext, MethodError, build_method, check_method
-from adadex_drake.eval.protocol import (EvalObject, TrialLog, TrialTask, _scenario_for, plan_trials, resolve_objects,
-                                        trial_seed)
+from adadex_drake.eval.protocol import (
+    EvalObject,
+    TrialLog,
+    TrialTask,
+    _scenario_for,
+    plan_trials,
+    resolve_objects,
+    trial_seed,
+)
 from adadex_drake.eval.report import sign_test_p, summarize, wilson_interval
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
@@ -404,7 +417,8 @@ def test_why_the_proposer_gave_no_grasp_is_in_the_reason_and_the_record():
             super().__init__()
             self.last_error = "GraspPoseGeneratorSystem: the pose generator returned non-finite grasps"
             self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
-            self.DeclareVectorOutputPort("target_grasp", 29, lambda context, out: out.SetFromVector(np.full(29, np.nan)))
+            self.DeclareVectorOutputPort("target_grasp", 29,
+                                         lambda context, out: out.SetFromVector(np.full(29, np.nan)))
 
     trial = Trial("adadexgrasp", "seen", "box", "box_00", "box_00", 1.0, 0, trial_seed(0, "box_00", 0))
     scenario = _scenario_for(TrialTask(trial, "contact: point\n", MethodContext()))

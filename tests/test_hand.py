@@ -68,7 +68,7 @@ def _table_chain_tip(rows, tip_link, tip_offset, angles):
         xyz = [float(v) for v in r["origin_xyz_m"].split()]
         w, x, y, z = (float(v) for v in r["origin_quat_wxyz"].split())
         axis = np.array([float(v) for v in r["axis"].split()])
-        from pydrake.common.eigen_geometry import Quaternion, AngleAxis
+        from pydrake.common.eigen_geometry import AngleAxis, Quaternion
         R0 = RotationMatrix(Quaternion(np.array([w, x, y, z]) / np.linalg.norm([w, x, y, z])))
         name = r["joint"].replace("rh_", "")
         Rj = RotationMatrix(AngleAxis(angles[name], axis / np.linalg.norm(axis)))

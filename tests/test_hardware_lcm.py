@@ -208,22 +208,32 @@ def test_decoders_raise_a_clear_error_on_a_hand_fixed_bad_message():
         ROOT_COMMAND_LAYOUT.check(ROOT_COMMAND_LAYOUT.make([0, 0, 0, 2, 0, 0, 0], 0))
 
 
+def _port_signature(port):
+    """(kind, size or value type) of a port: what a controller connected to it relies on."""
+    from pydrake.systems.framework import PortDataType
+    if port.get_data_type() == PortDataType.kVectorValued:
+        return ("vector", port.size())
+    return ("abstract", type(port.Allocate().get_value()).__name__)
+
+
 def test_hardware_station_exports_the_simulated_stations_ports_and_builds_the_same_pipeline():
+    """The two stations are siblings with one port contract (`diagrams.station_interface`): every shared
+    port exists in both, with the same size (vector) or value type (abstract)."""
+    from adadex_drake.diagrams.hardware_station import MakeHardwareStation
+    from adadex_drake.diagrams.station_interface import SHARED_INPUT_PORTS, SHARED_OUTPUT_PORTS
+
     scenario = load_scenario(data="contact: point")
-    lcm = DrakeLcm("memq://")
-    hw = MakeGraspStation(scenario, hardware=True, lcm=lcm)
+    hw = MakeHardwareStation(scenario, lcm=DrakeLcm("memq://"))
     sim = MakeGraspStation(scenario)
-    for i in range(sim.num_output_ports()):
-        name = sim.get_output_port(i).get_name()
-        if name.startswith(("plant.", "camera_")):  # simulation only (documented)
-            continue
-        assert hw.HasOutputPort(name), name
-    assert hw.HasOutputPort("hand.point_cloud") and hw.HasOutputPort("hardware.fault")
-    assert hw.GetInputPort("hand.desired_state").size() == STATE_DIM
-    pipeline = MakeGraspPipeline(scenario, station=hw)  # the same builder for both modes
+    for name in SHARED_OUTPUT_PORTS:
+        assert _port_signature(hw.GetOutputPort(name)) == _port_signature(sim.GetOutputPort(name)), name
+    for name in SHARED_INPUT_PORTS:
+        assert hw.GetInputPort(name).size() == sim.GetInputPort(name).size() == STATE_DIM
+    sim_only = {sim.get_output_port(i).get_name() for i in range(sim.num_output_ports())} - set(SHARED_OUTPUT_PORTS)
+    assert all(n.startswith(("plant.", "camera_")) for n in sim_only), sim_only  # documented as simulation only
+    assert hw.HasOutputPort("hardware.fault") and not hw.HasOutputPort("plant.state")
+    pipeline = MakeGraspPipeline(scenario, station=hw)  # the same builder for both
     assert pipeline.station is hw
-    with pytest.raises(ValueError, match="hardware=True"):
-        MakeGraspStation(scenario, lcm=lcm)
 
 
 def test_parse_simulate_output():

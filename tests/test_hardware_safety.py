@@ -1,7 +1,7 @@
 """Safety of the hardware station, diagram-based over in-process LCM (memq://) with a scripted fake robot.
 
 The fake robot publishes hand and root status each 10 ms step; the station under test is
-`MakeGraspStation(scenario, hardware=True)`. The watchdog runs on the context clock
+`MakeHardwareStation(scenario)`. The watchdog runs on the context clock
 (`hardware.watchdog_clock: sim`) so these unpaced tests are deterministic.
 """
 
@@ -11,7 +11,7 @@ from drake import lcmt_allegro_command
 from pydrake.lcm import DrakeLcm
 from pydrake.systems.analysis import Simulator
 
-from adadex_drake.diagrams.station import MakeGraspStation
+from adadex_drake.diagrams.hardware_station import MakeHardwareStation
 from adadex_drake.hand.spec import NUM_JOINTS, shadow_hand_spec
 from adadex_drake.hand.state import HandState
 from adadex_drake.scenario import load_scenario
@@ -42,7 +42,8 @@ class FakeRobot:
     def publish(self, t: float):
         utime = round(t * 1e6)
         j = self.s.j
-        self.lcm.Publish(self.hw.hand_status_channel, hand_status_message(j, np.zeros(NUM_JOINTS), j, utime=utime).encode())
+        status = hand_status_message(j, np.zeros(NUM_JOINTS), j, utime=utime)
+        self.lcm.Publish(self.hw.hand_status_channel, status.encode())
         self.lcm.Publish(self.hw.root_status_channel,
                          ROOT_STATUS_LAYOUT.make(np.r_[self.s.p, self.s.q, np.zeros(6)], utime).encode())
 
@@ -51,7 +52,7 @@ class FakeRobot:
 def rig():
     scenario = load_scenario(data=SCENARIO)
     lcm = DrakeLcm("memq://")
-    station = MakeGraspStation(scenario, hardware=True, lcm=lcm)
+    station = MakeHardwareStation(scenario, lcm=lcm)
     s0 = HandState([0.0, 0.3, 0.4], [1, 0, 0, 0], np.full(NUM_JOINTS, 0.2)).clamped()
     robot = FakeRobot(lcm, scenario.hardware, s0)
     simulator = Simulator(station)
@@ -70,7 +71,7 @@ def _step(simulator, ctx, robot, *, alive=True):
 
 
 def test_startup_without_a_robot_fails_with_a_clear_message():
-    station = MakeGraspStation(load_scenario(data=SCENARIO), hardware=True, lcm=DrakeLcm("memq://"))
+    station = MakeHardwareStation(load_scenario(data=SCENARIO), lcm=DrakeLcm("memq://"))
     with pytest.raises(HardwareStartupError, match=r"within 0.3 s .*ADADEX_HAND_STATUS.*hardware_sim"):
         station.wait_for_robot(station.CreateDefaultContext())
     # And initializing without waiting is refused too, instead of commanding an unknown pose.

@@ -20,11 +20,24 @@ from adadex_drake.models.classifier import GraspClassifier, classification_metri
 from adadex_drake.models.common import P_VT_COLUMNS
 from adadex_drake.models.contact_map import ContactMapModel, inverse_sqrt_class_weights
 from adadex_drake.models.image_classifier import ImageGraspClassifier, render_tactile_views
-from adadex_drake.models.pointnet2 import (MLP, PointNet2Encoder, PointNet2Segmenter, SetAbstraction,
-                                           ball_query, farthest_point_sample, gather_points)
+from adadex_drake.models.pointnet2 import (
+    MLP,
+    PointNet2Encoder,
+    PointNet2Segmenter,
+    SetAbstraction,
+    ball_query,
+    farthest_point_sample,
+    gather_points,
+)
 from adadex_drake.models.pose_generator import GraspPoseGenerator
-from adadex_drake.models.state_torch import (apply_correction_torch, correction_between_torch, matrix_to_quat,
-                                             matrix_to_rot6d, quat_to_matrix, rot6d_to_matrix)
+from adadex_drake.models.state_torch import (
+    apply_correction_torch,
+    correction_between_torch,
+    matrix_to_quat,
+    matrix_to_rot6d,
+    quat_to_matrix,
+    rot6d_to_matrix,
+)
 
 torch.set_num_threads(1)
 

@@ -27,7 +27,6 @@ from pydrake.systems.framework import DiagramBuilder
 from scipy.spatial import ConvexHull
 
 import adadex_drake.objects.drake_export as drake_export
-
 from adadex_drake.objects import (
     CATEGORIES,
     DEFAULT_OBJECT,

@@ -34,11 +34,16 @@ from adadex_drake.systems.contact_map_generator import ContactMapGenerator
 from adadex_drake.systems.grasp_adapter_system import AdapterCorrector, GraspAdapterSystem
 from adadex_drake.systems.grasp_classifier_system import GraspClassifierSystem
 from adadex_drake.systems.grasp_pose_generator import GraspPoseGeneratorSystem, LearnedGraspProposer
-from adadex_drake.systems.grasp_refinement import (Corrector, GraspRefinement, Judge, RefinementConfig,
-                                                   prelift_entry)
+from adadex_drake.systems.grasp_refinement import Corrector, GraspRefinement, Judge, RefinementConfig, prelift_entry
 from adadex_drake.systems.grasp_sequencer import Decision, GraspSequencer, Mode, SequencerConfig, SequencerStatus
-from adadex_drake.systems.object_frame import (cloud_frame, contact_points_to_C, hand_cloud_to_C, state_from_C,
-                                               state_to_C, visuo_tactile_in_C)
+from adadex_drake.systems.object_frame import (
+    cloud_frame,
+    contact_points_to_C,
+    hand_cloud_to_C,
+    state_from_C,
+    state_to_C,
+    visuo_tactile_in_C,
+)
 from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
 from adadex_drake.systems.tactile_mapper import map_tactile
 

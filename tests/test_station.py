@@ -38,12 +38,6 @@ def test_station_exports_the_documented_ports():
     for name in STATION_PORTS_OUT:
         assert station.HasOutputPort(name), name
     assert station.plant.num_positions() == 28 + 7
-    from pydrake.lcm import DrakeLcm
-    hw = MakeGraspStation(_scenario(), hardware=True, lcm=DrakeLcm("memq://"))
-    for name in [*STATION_PORTS_OUT, "hand.point_cloud"]:  # what controllers read exists in both modes
-        assert hw.HasOutputPort(name), name
-    assert hw.GetInputPort("hand.desired_state").size() == STATE_DIM
-    assert hw.HasOutputPort("hardware.fault")
 
 
 def test_desired_state_holds_the_hand_where_commanded():

@@ -182,8 +182,8 @@ def test_bad_input_gives_clear_errors(run_all, store, tmp_path):
     with pytest.raises(SystemExit, match="no adaptation pairs"):
         main(["adapter", "--data", str(failures), "--out", str(tmp_path / "r"), "--lambda-cls", "0", *FAST])
     # A classifier for another P_vt layout (no tactile columns) cannot score the default adapter's input.
-    from adadex_drake.training.tasks import MODEL_PRESETS
     from adadex_drake.models.classifier import GraspClassifier
+    from adadex_drake.training.tasks import MODEL_PRESETS
     other = GraspClassifier(tactile_features=False, **MODEL_PRESETS["tiny"]["classifier"])
     save_checkpoint(other, tmp_path / "other")
     with pytest.raises(SystemExit, match="columns"):

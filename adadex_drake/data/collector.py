@@ -18,9 +18,6 @@ Candidates per shard, in order:
 """
 
 import dataclasses
-import os
-import platform
-import subprocess
 import sys
 import time
 import zlib
@@ -38,7 +35,9 @@ from adadex_drake.hand.state import HandState
 from adadex_drake.objects.registry import get_object
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
 from adadex_drake.planning.map_grasp import MapGraspConfig
-from adadex_drake.process_pool import one_torch_thread as _worker_init, run_in_worker_processes
+from adadex_drake.process_pool import one_torch_thread as _worker_init
+from adadex_drake.process_pool import run_in_worker_processes
+from adadex_drake.provenance import git_revision, versions
 from adadex_drake.ray_tasks import run_on_ray
 from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import SequencerConfig
@@ -125,22 +124,9 @@ def shard_seed(seed: int, object_name: str, shard_index: int) -> int:
 
 
 def provenance(seed: int, argv=None) -> dict:
-    """Versions and git revision recorded with every shard."""
-    import pydrake
-    import torch
-    import zarr
-    try:
-        here = os.path.dirname(__file__)
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=here).stdout.strip() or "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, timeout=5, cwd=here).stdout.strip()
-        rev += "-dirty" if dirty and rev != "unknown" else ""
-    except (OSError, subprocess.SubprocessError):
-        rev = "unknown"
-    return {"seed": seed, "command": " ".join(argv if argv is not None else sys.argv), "git_revision": rev,
-            "versions": {"python": platform.python_version(), "drake": getattr(pydrake, "__version__", "?"),
-                         "torch": torch.__version__, "numpy": np.__version__, "zarr": zarr.__version__}}
+    """Versions and git revision ("-dirty" with local changes) recorded with every shard."""
+    return {"seed": seed, "command": " ".join(argv if argv is not None else sys.argv),
+            "git_revision": git_revision(mark_dirty=True), "versions": versions()}
 
 
 # ---- one shard --------------------------------------------------------------------------------------

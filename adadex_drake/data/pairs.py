@@ -183,4 +183,5 @@ def read_pairs(store: AttemptStore, mode: str = "combined") -> dict:
     return out
 
 
-__all__ = ["METRICS", "PAIR_KINDS", "PAPER_PAIRING", "PairingRule", "build_pairs", "pairwise_distance", "read_pairs", "write_pairs"]
+__all__ = ["METRICS", "PAIR_KINDS", "PAPER_PAIRING", "PairingRule", "build_pairs", "pairwise_distance", "read_pairs",
+           "write_pairs"]

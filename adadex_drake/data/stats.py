@@ -41,7 +41,8 @@ def compute_stats(store: AttemptStore) -> dict:
         "unreachable_candidates": int(sum(a["num_unreachable"] for a in shards.values())),
         "per_category": {c: group(cats == c) for c in sorted(set(cats))},
         "per_object": {o: group(objs == o) for o in sorted(set(objs))},
-        "per_source": {SOURCE_NAMES.get(int(s), f"source_{int(s)}"): group(rows["source"] == s) for s in sorted(set(rows["source"]))},
+        "per_source": {SOURCE_NAMES.get(int(s), f"source_{int(s)}"): group(rows["source"] == s)
+                       for s in sorted(set(rows["source"]))},
         "outcomes": {int(k): int(v) for k, v in zip(*np.unique(rows["outcome"], return_counts=True))},
         "tactile": {"success": tactile(y), "failure": tactile(~y)},
         "timing": {"mean_attempt_wall_s": float(rows["wall_time"].mean()) if n else None,

@@ -1,8 +1,9 @@
 """MakeHardwareStation: the LCM interface to a real hand, exporting the simulated station's ports.
 
-`MakeGraspStation(scenario, hardware=True)` calls this (RussTedrake/manipulation's MakeHardwareStation
-pattern): controllers see the same `<instance>.<signal>` ports whether they drive the simulation or a
-robot. Channels, rates and limits come from `scenario.hardware` (`adadex_drake.hardware_config`); the
+The sibling of `diagrams.station.MakeGraspStation` (as Drake's ManipulationStationHardwareInterface is of
+ManipulationStation): controllers see the same `<instance>.<signal>` ports (`diagrams.station_interface`)
+whether they drive the simulation or a robot. Channels, rates and limits come from `scenario.hardware`
+(`adadex_drake.hardware_config`); the
 message layouts are in `docs/hardware.md` and the codec modules `adadex_drake/systems/lcm_*.py`.
 
     hand.desired_state ─► HardwareSafetyFilter ─► split ─► RootPoseCommandEncoder ─► publish root command
@@ -47,7 +48,6 @@ from drake import (
     lcmt_drake_signal,
     lcmt_point_cloud,
 )
-from pydrake.common.value import AbstractValue
 from pydrake.geometry import Box, Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
 from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform
@@ -56,7 +56,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem, PySerializer
 from pydrake.systems.primitives import Demultiplexer
 
-from adadex_drake.diagrams.station import GraspStation
+from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
 from adadex_drake.hand.spec import NUM_JOINTS, shadow_hand_spec
 from adadex_drake.planning.hand_kinematics import add_kinematic_hand
 from adadex_drake.scenario import Scenario
@@ -75,15 +75,12 @@ from adadex_drake.systems.object_point_cloud import ObjectPointCloudExtractor
 
 __all__ = ["HardwareGraspStation", "MakeHardwareStation", "make_lcm"]
 
-_TACTILE_PORTS = ("force", "intensity", "in_contact", "contact_points_W", "patch")
-
-
 def make_lcm(url: str = "") -> DrakeLcm:
     """A DrakeLcm on `url`; empty means Drake's default (UDP multicast on the local network)."""
     return DrakeLcm(url) if url else DrakeLcm()
 
 
-class HardwareGraspStation(GraspStation):
+class HardwareGraspStation(StationBase):
     """The hardware station diagram plus handles (`lcm`, the subscribers, the safety filter).
 
     `plant` and `hand` are the kinematic-only model posed at the measured state (for MeshCat and the
@@ -138,17 +135,6 @@ class HardwareGraspStation(GraspStation):
         """(fault code, reason) of the safety filter in `station_context`."""
         code = FaultCode(int(self.GetOutputPort("hardware.fault").Eval(station_context)[0]))
         return code, self.GetOutputPort("hardware.fault_reason").Eval(station_context)
-
-    # ---- simulation-only set-up has no meaning here -------------------------------------------------
-    def place_object(self, station_context, rng):
-        raise NotImplementedError("hardware station: the object is placed in the real scene, not by the controller")
-
-    def object_pose(self, station_context):
-        raise NotImplementedError("hardware station: no object pose; read `object.pose_ground_truth` (stand-in only)")
-
-    def set_root_chart(self, station_context, X_WR):
-        raise NotImplementedError("hardware station: the root chart is the robot side's business; "
-                                  "commands are world-frame palm poses")
 
 
 def _add_table_visual(plant: MultibodyPlant, table) -> None:
@@ -230,9 +216,11 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     builder.Connect(split.get_output_port(0), root_cmd.get_input_port_values())
     builder.Connect(split.get_output_port(1), hand_cmd.get_command_input_port())
     builder.Connect(root_cmd.get_message_output_port(),
-                    publish("root_command", hw.root_command_channel, lcmt_drake_signal, hw.command_period).get_input_port())
+                    publish("root_command", hw.root_command_channel, lcmt_drake_signal,
+                            hw.command_period).get_input_port())
     builder.Connect(hand_cmd.get_message_output_port(),
-                    publish("hand_command", hw.hand_command_channel, lcmt_allegro_command, hw.command_period).get_input_port())
+                    publish("hand_command", hw.hand_command_channel, lcmt_allegro_command,
+                            hw.command_period).get_input_port())
 
     # ---- the measured hand on a kinematic-only plant: hand cloud and MeshCat ------------------------
     scene_graph = builder.AddNamedSystem("scene_graph", SceneGraph())
@@ -255,7 +243,7 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     builder.ExportInput(safety.get_desired_state_input_port(), "hand.desired_state")
     builder.ExportOutput(measured.get_state_output_port(), "hand.state_estimated")
     builder.ExportOutput(measured.get_velocity_output_port(), "hand.velocity_estimated")
-    for port in _TACTILE_PORTS:
+    for port in TACTILE_PORTS:
         builder.ExportOutput(tactile.GetOutputPort(f"tactile.{port}"), f"tactile.{port}")
     builder.ExportOutput(extractor.get_point_cloud_output_port(), "object.point_cloud")
     builder.ExportOutput(hand_cloud.get_point_cloud_output_port(), "hand.point_cloud")

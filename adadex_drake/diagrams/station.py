@@ -1,10 +1,10 @@
 """MakeGraspStation: the simulated tactile ShadowHand world with the ports a controller talks to.
 
 In the style of RussTedrake/manipulation's `MakeHardwareStation`: one function builds the station from a
-scenario; `hardware=True` builds the LCM interface to a real hand exporting the same ports
-(`adadex_drake.diagrams.hardware_station`; channels and rates in the scenario's `hardware:` section).
+scenario. Its sibling `diagrams.hardware_station.MakeHardwareStation` builds the LCM interface to a real
+hand exporting the same ports (the contract: `diagrams.station_interface`).
 
-Exported ports (the same names in simulation and on hardware):
+Exported ports (the shared ones are the same in simulation and on hardware):
   inputs:
     hand.desired_state: s_d (29) = [p_WP, q_WP (wxyz), j (22)], PD targets of the root and the joints.
   outputs:
@@ -31,11 +31,13 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction
-from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.diagrams.cameras import AddObjectCameras
-from adadex_drake.hand.model import AddShadowHand, HandModel, apply_hand_collision_filters
-from adadex_drake.objects.object_model import ObjectModel, body_name
+from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
+from adadex_drake.hand.model import AddShadowHand, apply_hand_collision_filters
+from adadex_drake.objects.drake_export import body_name
+from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
 from adadex_drake.perception_config import default_cameras
 from adadex_drake.scenario import Scenario
@@ -55,23 +57,17 @@ def object_collision_mode(scenario: Scenario, category: str) -> str:
     return "mesh"
 
 
-class GraspStation(Diagram):
-    """The station diagram plus handles for set-up code (the ports are the interface for controllers)."""
+class GraspStation(StationBase):
+    """The simulated station diagram plus handles for set-up code (the ports are the controllers' interface):
+    the scene graph, the object's model and body, the command converter; and the simulation-only set-up
+    below (placing the object, re-centring the hand's root chart)."""
 
     def __init__(self):
         super().__init__()
-        self.scenario: Scenario | None = None
-        self.plant = None
         self.scene_graph = None
-        self.hand: HandModel | None = None
         self.object_model: ObjectModel | None = None
         self.object_body = None
         self.desired_to_plant: HandDesiredStateToPlant | None = None
-        self.meshcat: Meshcat | None = None
-
-    def plant_context(self, station_context):
-        """The plant's context inside this station's context (the station may be nested in a pipeline)."""
-        return self.GetMutableSubsystemContext(self.plant, station_context)
 
     def set_root_chart(self, station_context, X_WR: RigidTransform) -> None:
         """Re-centres the hand's root chart (plant and command converter together), keeping the pose."""
@@ -108,25 +104,15 @@ def _add_table(plant, table) -> None:
     plant.RegisterVisualGeometry(plant.world_body(), X_WT, shape, "table_visual", [0.76, 0.70, 0.60, 1.0])
 
 
-def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hardware: bool = False,
-                     lcm=None) -> GraspStation:
-    """Builds the grasp station for `scenario`.
+def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> GraspStation:
+    """Builds the simulated grasp station for `scenario` (for a real hand: `MakeHardwareStation`).
 
     Args:
       scenario: a validated Scenario (see `adadex_drake.scenario.load_scenario`).
       meshcat: if given, the station publishes its geometry and contact forces there.
-      hardware: build the LCM hardware interface instead of the simulation (`MakeHardwareStation`: the
-        same ports except the simulation-only ones, plus `hardware.*` fault ports).
-      lcm: hardware only: the DrakeLcm to talk on (default: one on `scenario.hardware.lcm_url`).
     Returns:
       A GraspStation diagram with the ports listed in this module's docstring.
     """
-    if hardware:
-        from adadex_drake.diagrams.hardware_station import MakeHardwareStation  # imports this module
-
-        return MakeHardwareStation(scenario, meshcat, lcm=lcm)
-    if lcm is not None:
-        raise ValueError("MakeGraspStation: `lcm` is for the hardware station (hardware=True) only")
     scenario.validate()
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(scenario.plant, builder)
@@ -163,7 +149,7 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None, *, hard
     builder.ExportInput(desired.get_desired_state_input_port(), "hand.desired_state")
     builder.ExportOutput(estimator.get_state_output_port(), "hand.state_estimated")
     builder.ExportOutput(estimator.get_velocity_output_port(), "hand.velocity_estimated")
-    for port in ("force", "intensity", "in_contact", "contact_points_W", "patch"):
+    for port in TACTILE_PORTS:
         builder.ExportOutput(tactile.GetOutputPort(f"tactile.{port}"), f"tactile.{port}")
     builder.ExportOutput(extractor.get_point_cloud_output_port(), "object.point_cloud")
     for name, sensor in sensors.items():

@@ -30,8 +30,7 @@ from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.spec import NUM_PADS, HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, HandState
-from adadex_drake.systems.object_frame import (cloud_frame, cloud_to_C, content_digest, object_cloud_arrays,
-                                               state_from_C)
+from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
 __all__ = ["FLEXION_JOINTS", "THUMB_PAD", "AnalyticGraspProposer", "ContactCountJudge", "DenseTactileCorrector",

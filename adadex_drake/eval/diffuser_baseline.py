@@ -29,8 +29,7 @@ from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.models.bps import tactile_features
 from adadex_drake.models.state_torch import apply_correction_torch
-from adadex_drake.systems.object_frame import (cloud_frame, cloud_to_C, content_digest, object_cloud_arrays,
-                                               state_from_C)
+from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
 __all__ = ["DiffuserGraspProposer", "EvaluatorGradientCorrector", "EvaluatorJudge"]

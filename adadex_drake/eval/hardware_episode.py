@@ -1,7 +1,7 @@
 """One grasp episode on the hardware (LCM) station: the controller side of `simulate --hardware`.
 
-The same pipeline as `eval.episode.run_episode` (`MakeGraspPipeline(scenario, station=MakeGraspStation(
-scenario, hardware=True))`), run paced at real time against a robot (or `python -m
+The same pipeline as `eval.episode.run_episode` (`MakeGraspPipeline(scenario, station=MakeHardwareStation(
+scenario))`), run paced at real time against a robot (or `python -m
 adadex_drake.hardware_sim`). What differs is only what cannot be done to a real robot:
 
 1. Start-up: wait for the robot's first status and a point cloud from every camera
@@ -30,8 +30,15 @@ from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.diagrams.hardware_station import HardwareGraspStation, MakeHardwareStation
 from adadex_drake.diagrams.pipeline import GraspPipeline
-from adadex_drake.eval.episode import (PARK_POSITION_W, EpisodeResult, draw_cloud, mark_stage, proposer_failure,
-                                       refinement_extras, save_replay)
+from adadex_drake.eval.episode import (
+    PARK_POSITION_W,
+    EpisodeResult,
+    draw_cloud,
+    mark_stage,
+    proposer_failure,
+    refinement_extras,
+    save_replay,
+)
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
 from adadex_drake.hand.state import HandState
 from adadex_drake.scenario import Scenario
@@ -106,7 +113,7 @@ def run_hardware_episode(scenario: Scenario, *, pipeline: GraspPipeline, meshcat
     criteria = criteria or SuccessCriteria()
     station = pipeline.station
     if not isinstance(station, HardwareGraspStation):
-        raise TypeError("run_hardware_episode needs a pipeline built on MakeGraspStation(..., hardware=True)")
+        raise TypeError("run_hardware_episode needs a pipeline built on MakeHardwareStation(...)")
     wall0 = time.perf_counter()
     lcm = station.lcm
 

@@ -111,7 +111,8 @@ def run_two_process_episode(*, seed: int = 0, method: str = "heuristic", contact
         scenario.write_text(scenario_text if scenario_text is not None else roundtrip_scenario_text(contact=contact))
         robot_log, ctrl_log = tmp / "robot.log", tmp / "controller.log"
         py = shlex.quote(sys.executable)
-        common = f"--scenario {shlex.quote(str(scenario))} --seed {seed} --contact {contact} --lcm-url {shlex.quote(url)}"
+        common = (f"--scenario {shlex.quote(str(scenario))} --seed {seed} --contact {contact} "
+                  f"--lcm-url {shlex.quote(url)}")
         script = (f"{_NETNS_SETUP} || exit 90; "
                   f"{py} -m adadex_drake.hardware_sim {common} > {robot_log} 2>&1 & "
                   f"{py} -m adadex_drake.simulate --hardware {common} --method {shlex.quote(method)} "
@@ -146,7 +147,9 @@ def compare_with_in_process(lcm: LcmEpisode, *, seed: int = 0, method: str = "he
     from adadex_drake.eval.methods import MethodContext, build_method
     from adadex_drake.scenario import load_scenario
 
-    scenario = load_scenario(data=scenario_text if scenario_text is not None else roundtrip_scenario_text(contact=contact))
+    if scenario_text is None:
+        scenario_text = roundtrip_scenario_text(contact=contact)
+    scenario = load_scenario(data=scenario_text)
     scenario.seed = seed
     scenario.point_cloud.seed = seed
     scenario.validate()

@@ -15,8 +15,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from adadex_drake.atomic_io import write_text_atomic
-from adadex_drake.eval.protocol import COMPARABLE, TrialLog, comparable_settings, still_skipped, write_json_atomic
+from adadex_drake.atomic_io import write_json_atomic, write_text_atomic
+from adadex_drake.eval.protocol import COMPARABLE, TrialLog, comparable_settings, still_skipped
 
 __all__ = ["MergeError", "merge_evaluations"]
 

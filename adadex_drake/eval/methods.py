@@ -331,8 +331,7 @@ def _check_diffuser(ctx, name):
 
 
 def _build_diffuser(ctx, scenario, name):
-    from adadex_drake.eval.diffuser_baseline import (DiffuserGraspProposer, EvaluatorGradientCorrector,
-                                                     EvaluatorJudge)
+    from adadex_drake.eval.diffuser_baseline import DiffuserGraspProposer, EvaluatorGradientCorrector, EvaluatorJudge
     diffuser, evaluator, *vt = (_diffuser_model(ctx, m, name) for m in _DIFFUSER_MODELS[name])
     proposer = DiffuserGraspProposer(diffuser, evaluator, num_samples=ctx.diffuser_samples, seed=ctx.seed % (2**31))
     if not vt:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import socket
 import sys
@@ -33,13 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
+from adadex_drake.atomic_io import json_safe, write_text_atomic
 from adadex_drake.eval.methods import MethodContext
-from adadex_drake.atomic_io import write_text_atomic
-from adadex_drake.process_pool import one_torch_thread as _worker_init, run_in_worker_processes
+from adadex_drake.process_pool import one_torch_thread as _worker_init
+from adadex_drake.process_pool import run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 
-__all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "json_safe", "plan_trials",
-           "resolve_objects", "run_trial", "run_trials", "trial_seed", "write_json_atomic", "write_text_atomic"]
+__all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "plan_trials", "resolve_objects",
+           "run_trial", "run_trials", "trial_seed"]
 
 #: Mixed into every trial seed so evaluation placements never coincide with the data engine's shards
 #: (`adadex_drake.data.collector.shard_seed` uses the same (seed, object, index) inputs).
@@ -50,30 +50,6 @@ def trial_seed(seed: int, object_key: str, trial_index: int) -> int:
     """A 63-bit seed from (command seed, object, trial index) only: the same for every method."""
     ss = np.random.SeedSequence([int(seed), zlib.crc32(object_key.encode()), int(trial_index), EVAL_SEED_DOMAIN])
     return int(ss.generate_state(2, np.uint32).astype(np.uint64).view(np.uint64)[0] >> np.uint64(1))
-
-
-# ---- atomic files: adadex_drake.atomic_io ------------------------------------------------------
-
-def json_safe(x):
-    """NaN / inf -> None, numpy -> Python, tuples -> lists, recursively (strict JSON)."""
-    if isinstance(x, dict):
-        return {str(k): json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return json_safe(x.tolist())
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    return x
-
-
-def write_json_atomic(path: Path, obj) -> Path:
-    return write_text_atomic(path, json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 
 
 # ---- objects ----------------------------------------------------------------------------------------

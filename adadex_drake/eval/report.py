@@ -28,16 +28,16 @@ import csv
 import io
 import json
 import math
-import platform
 from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from adadex_drake.atomic_io import write_bytes_atomic, write_text_atomic
-from adadex_drake.eval.protocol import TrialLog, has_error, write_json_atomic
+from adadex_drake.atomic_io import write_bytes_atomic, write_json_atomic, write_text_atomic
+from adadex_drake.eval.protocol import TrialLog, has_error
+from adadex_drake.provenance import git_revision, versions
 
-__all__ = ["PAPER_GAIN", "SPLIT_COLUMNS", "git_revision", "sign_test_p", "summarize", "wilson_interval", "write_report"]
+__all__ = ["PAPER_GAIN", "SPLIT_COLUMNS", "sign_test_p", "summarize", "wilson_interval", "write_report"]
 
 SPLIT_COLUMNS = {"seen": "Seen Objects", "unseen_objects": "Unseen Objects", "unseen_categories": "Unseen Categories",
                  "user": "User Objects"}
@@ -69,55 +69,6 @@ def _rate(recs: list[dict]) -> dict:
             # (a failure); refinement_errors: its judge or corrector raised and the grasp was lifted as it was.
             "errors": sum(1 for r in recs if has_error(r)), "raised": sum(1 for r in recs if r.get("error")),
             "refinement_errors": sum(1 for r in recs if r.get("refinement_errors"))}
-
-
-def git_revision() -> str:
-    """The checkout's commit, read from .git files (no git process); "unknown" outside a checkout."""
-    here = Path(__file__).resolve()
-    for d in here.parents:
-        git = d / ".git"
-        if git.is_file():  # a worktree / submodule: "gitdir: PATH"
-            try:
-                git = (d / git.read_text().split(":", 1)[1].strip()).resolve()
-            except (OSError, IndexError):
-                return "unknown"
-        if git.is_dir():
-            try:
-                head = (git / "HEAD").read_text().strip()
-                if not head.startswith("ref:"):
-                    return head
-                ref = head.split(":", 1)[1].strip()
-                for base in (git, _common_dir(git)):
-                    if (base / ref).is_file():
-                        return (base / ref).read_text().strip()
-                    packed = base / "packed-refs"
-                    if packed.is_file():
-                        for line in packed.read_text().splitlines():
-                            if line.endswith(" " + ref):
-                                return line.split()[0]
-            except OSError:
-                pass
-            return "unknown"
-    return "unknown"
-
-
-def _common_dir(git: Path) -> Path:
-    f = git / "commondir"
-    try:
-        return (git / f.read_text().strip()).resolve() if f.is_file() else git
-    except OSError:
-        return git
-
-
-def versions() -> dict:
-    from importlib import metadata
-    out = {"python": platform.python_version()}
-    for dist in ("drake", "torch", "numpy", "trimesh", "matplotlib"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = None
-    return out
 
 
 def _order(values, preferred) -> list:

@@ -49,11 +49,16 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
-from adadex_drake.models.common import (GraspModel, StateFeatures, TactileCloudFeatures, default_joint_limits,
-                                        register_model, sa_to_json)
+from adadex_drake.models.common import (
+    GraspModel,
+    StateFeatures,
+    TactileCloudFeatures,
+    default_joint_limits,
+    register_model,
+    sa_to_json,
+)
 from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Encoder
-from adadex_drake.models.state_torch import (CORRECTION_DIM, apply_correction_torch,
-                                             correction_between_torch)
+from adadex_drake.models.state_torch import CORRECTION_DIM, apply_correction_torch, correction_between_torch
 
 __all__ = ["GraspAdapter", "apply_correction_torch", "correction_between_torch", "make_success_prob"]
 

@@ -17,15 +17,13 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import math
 import os
 from pathlib import Path
-from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
 
-from adadex_drake.atomic_io import atomic_path
+from adadex_drake.atomic_io import atomic_path, json_safe
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models import adapter, classifier, contact_map, image_classifier, pose_generator  # noqa: F401
 from adadex_drake.models.common import MODEL_REGISTRY, GraspModel
@@ -51,21 +49,6 @@ def checkpoint_paths(path_dir_or_prefix: str | os.PathLike, kind: str | None = N
     if p.suffix in (".json", ".safetensors"):
         p = p.with_suffix("")
     return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
-
-
-def _json_safe(x: Any) -> Any:
-    """NaN / inf -> None, tuples -> lists, numpy and torch scalars -> floats, recursively."""
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, torch.Tensor):
-        return _json_safe(x.detach().cpu().tolist())
-    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def _sha256(path: Path) -> str:
@@ -116,7 +99,7 @@ def save_checkpoint(model: GraspModel, path_dir_or_prefix: str | os.PathLike, co
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "torch_version": torch.__version__,
     }
-    text = json.dumps(_json_safe(meta), indent=2, allow_nan=False)
+    text = json.dumps(json_safe(meta), indent=2, allow_nan=False)
     _atomic_write(json_path, lambda tmp: Path(tmp).write_text(text + "\n"))
     return json_path
 

@@ -26,9 +26,17 @@ from scipy.stats import rankdata
 from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
-from adadex_drake.models.common import (HAND_CLOUD_COLUMNS, GraspModel, HandCloudFeatures, StateFeatures,
-                                        TactileCloudFeatures, default_joint_limits, register_model, sa_to_json,
-                                        success_bce_loss)
+from adadex_drake.models.common import (
+    HAND_CLOUD_COLUMNS,
+    GraspModel,
+    HandCloudFeatures,
+    StateFeatures,
+    TactileCloudFeatures,
+    default_joint_limits,
+    register_model,
+    sa_to_json,
+    success_bce_loss,
+)
 from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Encoder
 
 __all__ = ["GraspClassifier", "classification_metrics", "HAND_SA"]

@@ -55,7 +55,7 @@ def default_joint_limits(hand_id: str, lower, upper) -> tuple[list[float], list[
     lower, upper = [float(v) for v in lower], [float(v) for v in upper]
     if len(lower) != NUM_JOINTS or len(upper) != NUM_JOINTS:
         raise ValueError(f"joint limits need {NUM_JOINTS} entries, got {len(lower)} and {len(upper)}")
-    if any(u <= l for l, u in zip(lower, upper)):
+    if any(hi <= lo for lo, hi in zip(lower, upper)):
         raise ValueError("every upper joint limit must exceed its lower limit")
     return lower, upper
 

@@ -25,8 +25,14 @@ import torch
 from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
-from adadex_drake.models.common import (NUM_CLASSES, P_OBJ_COLUMNS, GraspModel, collapse_contact_ids,
-                                        register_model, sa_to_json)
+from adadex_drake.models.common import (
+    NUM_CLASSES,
+    P_OBJ_COLUMNS,
+    GraspModel,
+    collapse_contact_ids,
+    register_model,
+    sa_to_json,
+)
 from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Segmenter
 
 __all__ = ["ContactMapModel", "inverse_sqrt_class_weights"]

@@ -31,8 +31,15 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models.adapter import _Denoiser
-from adadex_drake.models.bps import (DEFAULT_BPS_RADIUS, DEFAULT_BPS_SEED, DEFAULT_NUM_BASIS, TACTILE_COLUMNS,
-                                     TACTILE_DIM, basis_points, bps_encode)
+from adadex_drake.models.bps import (
+    DEFAULT_BPS_RADIUS,
+    DEFAULT_BPS_SEED,
+    DEFAULT_NUM_BASIS,
+    TACTILE_COLUMNS,
+    TACTILE_DIM,
+    basis_points,
+    bps_encode,
+)
 from adadex_drake.models.common import GraspModel, StateFeatures, default_joint_limits, register_model
 from adadex_drake.models.pointnet2 import MLP
 from adadex_drake.models.state_torch import STATE_DIM, matrix_to_quat, rot6d_to_matrix

@@ -26,8 +26,14 @@ import torch
 from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
-from adadex_drake.models.common import (P_VT_COLUMNS, GraspModel, StateFeatures, default_joint_limits,
-                                        register_model, success_bce_loss)
+from adadex_drake.models.common import (
+    P_VT_COLUMNS,
+    GraspModel,
+    StateFeatures,
+    default_joint_limits,
+    register_model,
+    success_bce_loss,
+)
 from adadex_drake.models.pointnet2 import MLP
 
 __all__ = ["ImageGraspClassifier", "render_tactile_views"]

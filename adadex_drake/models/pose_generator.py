@@ -32,9 +32,17 @@ import torch
 from torch import nn
 
 from adadex_drake.hand.spec import HAND_ID
-from adadex_drake.models.common import (NUM_CLASSES, P_OBJ_COLUMNS, GraspModel, StateFeatures,
-                                        collapse_contact_ids, default_joint_limits, register_model, sa_to_json,
-                                        success_mask_mean)
+from adadex_drake.models.common import (
+    NUM_CLASSES,
+    P_OBJ_COLUMNS,
+    GraspModel,
+    StateFeatures,
+    collapse_contact_ids,
+    default_joint_limits,
+    register_model,
+    sa_to_json,
+    success_mask_mean,
+)
 from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Encoder
 from adadex_drake.models.state_torch import matrix_to_quat, quat_to_matrix, rot6d_to_matrix
 

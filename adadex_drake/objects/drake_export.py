@@ -31,21 +31,26 @@ import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Literal
 
 import fast_simplification
 import numpy as np
 import trimesh
 
-from adadex_drake.objects.object_model import body_name
-
-if TYPE_CHECKING:
-    from adadex_drake.objects.object_model import CollisionMode, ObjectModel
-
 FORMAT_VERSION = 1
 """Bump whenever the files written for the same inputs change, to invalidate old cache folders."""
 
 COLLISION_MODES: tuple[str, ...] = ("mesh", "convex_hull", "convex_decomposition")
+CollisionMode = Literal["mesh", "convex_hull", "convex_decomposition"]
+"""How the written model's collision geometry represents the object (see `ObjectModel.write_drake_model`)."""
+
+
+def body_name(object_name: str) -> str:
+    """Name of the single rigid body in the SDFormat model written for ``object_name``.
+
+    Look the body up after parsing with ``plant.GetBodyByName(body_name(name), model_instance)``.
+    """
+    return f"{object_name}_body"
 
 # A decimated mesh whose volume moved by more than this fraction no longer represents the object.
 _MAX_DECIMATION_VOLUME_CHANGE = 0.15
@@ -79,7 +84,7 @@ DEFAULT_DECOMPOSITION = ConvexDecompositionSettings()
 
 
 def write_drake_model(
-    model: ObjectModel,
+    model,
     directory: str | Path,
     *,
     collision: CollisionMode = "mesh",
@@ -130,7 +135,7 @@ def write_drake_model(
 
 
 def content_hash(
-    model: ObjectModel,
+    model,
     *,
     collision: str,
     max_collision_faces: int,
@@ -251,7 +256,7 @@ def convex_decomposition(
 
 
 def _collision_meshes(
-    model: ObjectModel, collision: str, max_faces: int, decomposition: ConvexDecompositionSettings
+    model, collision: str, max_faces: int, decomposition: ConvexDecompositionSettings
 ) -> list[trimesh.Trimesh]:
     if collision == "mesh":
         return [decimate_watertight(model.mesh, max_faces)[0]]
@@ -273,7 +278,7 @@ def _f(x: float) -> str:
 
 
 def sdf_text(
-    model: ObjectModel,
+    model,
     *,
     visual_file: str,
     collision_files: list[str],

@@ -18,17 +18,16 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import trimesh
 
+from adadex_drake.objects.drake_export import CollisionMode, write_drake_model
 from adadex_drake.objects.mesh_repair import MeshRepair
 
 SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen_objects", "unseen_categories", "user")
 """Valid values of `ObjectModel.split`: the three evaluation splits of the paper, or a user's object."""
 
-CollisionMode = Literal["mesh", "convex_hull", "convex_decomposition"]
 
 DEFAULT_FRICTION = 0.7
 """Coulomb friction coefficient (static = dynamic) used unless a category overrides it.
@@ -47,14 +46,6 @@ _NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 # The COM of a re-centred mesh is at the origin to round-off; 1 micrometre is far below anything physical.
 _COM_TOLERANCE_M = 1e-6
-
-
-def body_name(object_name: str) -> str:
-    """Name of the single rigid body in the SDFormat model written for ``object_name``.
-
-    Look the body up after parsing with ``plant.GetBodyByName(body_name(name), model_instance)``.
-    """
-    return f"{object_name}_body"
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,9 +258,6 @@ class ObjectModel:
             adadex_drake.objects.drake_export.MissingDependencyError: ``"convex_decomposition"``
                 without ``coacd`` installed.
         """
-        # Imported here: drake_export needs only this module's constants, not the other way round.
-        from adadex_drake.objects.drake_export import write_drake_model
-
         if max_collision_faces is None:
             max_collision_faces = self.max_collision_faces
         return write_drake_model(

@@ -23,8 +23,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from adadex_drake.objects.drake_export import CollisionMode
 from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, load_user_mesh
-from adadex_drake.objects.object_model import CollisionMode, ObjectModel
+from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.procedural import make_object
 
 TRAIN_CATEGORIES: tuple[str, ...] = ("box", "cylinder", "bottle", "mug", "bowl", "fruit")

@@ -102,8 +102,8 @@ class HeuristicGraspProposer:
                 cy, sy = np.cos(yaw), np.sin(yaw)
                 a_yaw = np.array([cy * a0[0] - sy * a0[1], sy * a0[0] + cy * a0[1], 0.0])
                 for a in ((a_yaw, -a_yaw) if both_sides else (a_yaw,)):
-                    out.append(self._hypothesis(slab, c, a, z_g, f"yaw {np.rad2deg(yaw):+.0f} deg, height {f:.2f}"
-                                                + (", mirrored" if a is not a_yaw else ""), pts if outer_wall else None))
+                    label = f"yaw {np.rad2deg(yaw):+.0f} deg, height {f:.2f}" + (", mirrored" if a is not a_yaw else "")
+                    out.append(self._hypothesis(slab, c, a, z_g, label, pts if outer_wall else None))
         return out
 
     def _hypothesis(self, slab, c, a, z_g, label, cloud=None) -> "ContactHypothesis":

@@ -51,8 +51,7 @@ from adadex_drake.planning.hand_kinematics import PadKinematics
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
 from adadex_drake.planning.reach_planner import PlanningError, ReachPlanner
 from adadex_drake.rl.config import EnvConfig
-from adadex_drake.rl.observation import (ACTION_DIM, OBS_CLIP, basis_points, build_observation, obs_dim,
-                                         object_features)
+from adadex_drake.rl.observation import ACTION_DIM, OBS_CLIP, basis_points, build_observation, object_features, obs_dim
 from adadex_drake.rl.reward import RewardTerms, grasp_reward
 from adadex_drake.scenario import Scenario, load_scenario
 from adadex_drake.systems.point_cloud_utils import point_cloud_to_numpy
@@ -237,7 +236,8 @@ class GraspEnv(gym.Env):
         closed = self._kin.squeeze_target(target_W, self.scenario.sequencer.squeeze_depth)
         self._ep = _Episode(
             name=name, sim=sim, view=view, p_WC=p_WC, X_CW=X_CW, target_W=target_W,
-            target_C=target_W.expressed_in(X_CW), target_O=target_W.expressed_in(view.X_WO.inverse()), closed_j=closed.j, command=pregrasp_W,
+            target_C=target_W.expressed_in(X_CW), target_O=target_W.expressed_in(view.X_WO.inverse()),
+            closed_j=closed.j, command=pregrasp_W,
             object_block=object_features(view.xyz_W - p_WC, self._bps), palm_z0=float(pregrasp_W.p[2]),
             wall0=time.perf_counter())
         self._read()
@@ -258,7 +258,8 @@ class GraspEnv(gym.Env):
         success = self._update_hold(ep)
         shift = float(np.linalg.norm(ep.X_WO.translation()[:2] - ep.view.X_WO.translation()[:2]))
         terms = grasp_reward(cfg.reward, hand_O=ep.hand_W.expressed_in(ep.X_WO.inverse()), target_O=ep.target_O,
-                             command_j=ep.command.j, closed_j=ep.closed_j, in_contact=ep.in_contact, rise=ep.rise, lift_height=cfg.lift_height,
+                             command_j=ep.command.j, closed_j=ep.closed_j, in_contact=ep.in_contact, rise=ep.rise,
+                             lift_height=cfg.lift_height,
                              object_shift_xy=shift, success=success)
         ep.reward_terms = terms
         fell = ep.X_WO.translation()[2] < self.scenario.table.top_z - 0.05 or shift > cfg.max_object_shift

@@ -15,7 +15,8 @@ Per control step (all terms from the simulator's ground truth; the policy never 
            criterion of `adadex_drake.eval.success`) for the environment's hold time; the episode ends.
 
 g(x) = 1 - tanh(x) keeps the reach, contact and lift terms positive (the push penalty is at most
-`push_weight` per step), so ending an episode early (the object pushed off) loses reward. Distances in metres, angles in radians.
+`push_weight` per step), so ending an episode early (the object pushed off) loses reward. Distances in metres,
+angles in radians.
 """
 
 from dataclasses import dataclass

@@ -24,7 +24,6 @@ that never lifts, the same rule over the whole episode. Labels: the environment'
 
 import time
 import zlib
-from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
@@ -36,6 +35,7 @@ from adadex_drake.data.pairs import METRICS, write_pairs
 from adadex_drake.data.schema import SOURCES, validate_rows
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.objects.registry import get_object
+from adadex_drake.provenance import git_revision, versions
 from adadex_drake.rl.env import GraspEnv
 from adadex_drake.rl.policy import LoadedPolicy, load_policy, policy_env_config
 from adadex_drake.systems.tactile_mapper import map_tactile
@@ -93,35 +93,12 @@ def run_episode(env: GraspEnv, policy: LoadedPolicy, *, seed: int, placement_see
     return episode_record(env, info, wall0)
 
 
-def _git_revision() -> str:
-    """HEAD's commit read from the repository's files (no git process)."""
-    here = Path(__file__).resolve()
-    for d in here.parents:
-        head = d / ".git" / "HEAD"
-        if head.is_file():
-            ref = head.read_text().strip()
-            if not ref.startswith("ref: "):
-                return ref
-            ref = ref[5:]
-            loose = d / ".git" / ref
-            if loose.is_file():
-                return loose.read_text().strip()
-            packed = d / ".git" / "packed-refs"
-            if packed.is_file():
-                for line in packed.read_text().splitlines():
-                    if line.endswith(" " + ref):
-                        return line.split()[0]
-            return "unknown"
-    return "unknown"
-
-
 def rollout_to_store(policy_path, store_path, *, episodes: int, split: str | None = None, objects=None,
                      episodes_per_shard: int = 5, seed: int = 0, deterministic: bool = False,
                      target_perturbation: float = 0.5, command: str = "", log=print) -> dict:
     """Records `episodes` policy episodes (rounded up to whole shards) into the store; resumable.
 
     Returns {"shards", "attempts", "successes", "skipped"} for this call."""
-    from adadex_drake.rl.train import versions
     if episodes < 1 or episodes_per_shard < 1:
         raise ValueError("--episodes and --episodes-per-shard must be >= 1")
     policy = load_policy(policy_path)
@@ -135,7 +112,7 @@ def rollout_to_store(policy_path, store_path, *, episodes: int, split: str | Non
     env.record = True
     store = AttemptStore(store_path, create=True, attrs={"command": command})
     done = store.finished_shards()
-    prov = {"seed": seed, "command": command, "git_revision": _git_revision(), "versions": versions(),
+    prov = {"seed": seed, "command": command, "git_revision": git_revision(), "versions": versions(),
             "policy": str(policy.path)}
     shards = -(-episodes // episodes_per_shard)
     names = env.objects

@@ -21,7 +21,6 @@ its summary. Workers are spawned (Drake, VTK and torch do not survive a fork) wi
 import contextlib
 import json
 import os
-import platform
 import re
 import sys
 import time
@@ -30,20 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from adadex_drake.atomic_io import atomic_path, save_figure_atomic, write_json_atomic, write_text_atomic
+from adadex_drake.provenance import versions
 from adadex_drake.rl.config import RLConfig, dump_yaml, load_rl_config
 from adadex_drake.rl.stop_request import StopRequest, TrainingInterrupted
 
 _CKPT = re.compile(r"ppo_(\d+)_steps\.zip$")
-
-
-def versions() -> dict:
-    import gymnasium
-    import pydrake
-    import stable_baselines3
-    import torch
-    return {"python": platform.python_version(), "drake": getattr(pydrake, "__version__", "?"),
-            "torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-            "stable_baselines3": stable_baselines3.__version__}
 
 
 def latest_checkpoint(out: Path) -> tuple[Path | None, int]:
@@ -289,7 +279,8 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
     remaining = steps - model.num_timesteps
     with StopRequest() if stop is None else contextlib.nullcontext(stop) as stop:
         if remaining > 0:
-            model.learn(total_timesteps=remaining, callback=[*_callbacks(out, cfg, steps), stop_on_request_callback(stop)],
+            callbacks = [*_callbacks(out, cfg, steps), stop_on_request_callback(stop)]
+            model.learn(total_timesteps=remaining, callback=callbacks,
                         reset_num_timesteps=False)
         if stop.requested and model.num_timesteps < steps:
             # Back from `learn` at a step boundary: nothing is half done, so this is the same every time.
@@ -314,7 +305,7 @@ def train(cfg: RLConfig, *, out, steps: int, envs: int = 2, seed: int = 0, comma
                                      if (out / "bc" / "summary.json").exists() else None),
                "command": command, "versions": versions(), "curve": str(out / "curve.png"),
                "model": str(final)}
-    write_json_atomic(summary_path, _json_safe(summary))
+    write_json_atomic(summary_path, summary)
     plot_curve(out)  # again, with the deterministic evaluation
     log(f"done: {json.dumps(_brief(summary))}")
     return summary
@@ -324,11 +315,6 @@ def _brief(summary: dict) -> dict:
     ev = summary.get("final_eval") or {}
     return {"steps": summary.get("steps"), "train_success_rate_rolling": summary.get("train_success_rate_rolling"),
             "eval_success_rate": ev.get("success_rate"), "eval_episodes": ev.get("episodes")}
-
-
-def _json_safe(x):
-    from adadex_drake.eval.protocol import json_safe
-    return json_safe(x)
 
 
 def load_config_for(args) -> RLConfig:

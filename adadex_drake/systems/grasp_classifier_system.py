@@ -13,8 +13,12 @@ from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.hand.state import STATE_DIM, HandState
-from adadex_drake.systems.object_frame import (VisuoTactileObservation, content_digest, object_cloud_arrays,
-                                               visuo_tactile_in_C)
+from adadex_drake.systems.object_frame import (
+    VisuoTactileObservation,
+    content_digest,
+    object_cloud_arrays,
+    visuo_tactile_in_C,
+)
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 from adadex_drake.tactile_config import TactileConfig
 

@@ -17,8 +17,7 @@ from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM
 from adadex_drake.systems.contact_map_generator import ContactMapGenerator
 from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
-from adadex_drake.systems.object_frame import (cloud_frame, cloud_to_C, content_digest, object_cloud_arrays,
-                                               state_from_C)
+from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
 __all__ = ["GraspPoseGeneratorSystem", "LearnedGraspProposer"]

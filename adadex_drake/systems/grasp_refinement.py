@@ -9,7 +9,8 @@ At every pre-lift moment of the `GraspSequencer` the refinement judges the grasp
 with tau = 0.5 and K = 5 corrections at most (the paper's supplementary). With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
 the commanded grasp of the highest y_i and lifts that (a correction that made the grasp worse in the
-classifier's eyes is undone; ``last``, the paper's rule, lifts whatever the K-th correction gave). The judge and the corrector are
+classifier's eyes is undone; ``last``, the paper's rule, lifts whatever the K-th correction gave). The judge and the
+corrector are
 small protocols (`Judge`, `Corrector`) so the baselines reuse this loop: the default wraps the learned
 classifier (`ClassifierJudge`) and adapter (`AdapterCorrector`); a "resample on failure" baseline passes a
 corrector that draws a fresh grasp, the "intuitive closed loop" one that moves the hand closer when a pad
@@ -187,7 +188,8 @@ class GraspRefinement(VisuoTactileInputs):
       refinement.corrections: AbstractValue list of (28,) Δs per re-grasp: the change of the commanded
         grasp in C (``target_C.correction_to(new_target_C)``; what the adapter sampled, up to clamping).
       refinement.log: AbstractValue list of dicts, one per judgement: time, iteration k, y, action ("lift" |
-        "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W / correction (re-grasps) or error (a failed judgement or
+        "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W /
+        correction (re-grasps) or error (a failed judgement or
         correction, which lifts: the loop falls back to the open-loop grasp rather than stopping).
       refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
         ("judge", "corrector", or "cloud" when no cloud could be latched at rest), iteration k, time (s),

@@ -28,7 +28,12 @@ from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.systems.lcm_serializer import MessageLayoutError
-from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS, numpy_to_point_cloud, point_cloud_to_numpy, rgb_to_uint8
+from adadex_drake.systems.point_cloud_utils import (
+    XYZ_RGB_FIELDS,
+    numpy_to_point_cloud,
+    point_cloud_to_numpy,
+    rgb_to_uint8,
+)
 
 __all__ = ["LcmToPointCloud", "PointCloudEncoder", "check_point_cloud", "decode_point_cloud",
            "point_cloud_message"]
@@ -118,7 +123,10 @@ def decode_point_cloud(msg) -> tuple[np.ndarray, np.ndarray | None]:
     check_point_cloud(msg)
     n = msg.width * msg.height
     order = ">" if msg.flags & lcmt_point_cloud.IS_BIGENDIAN else "<"
-    raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(n, msg.point_step) if n else np.zeros((0, msg.point_step), np.uint8)
+    if n:
+        raw = np.frombuffer(msg.data, dtype=np.uint8).reshape(n, msg.point_step)
+    else:
+        raw = np.zeros((0, msg.point_step), np.uint8)
     fields = _fields_by_name(msg)
 
     def column(f, count=1):

@@ -75,7 +75,8 @@ class SignalLayout:
         if self.quaternion_at is not None:
             n = float(np.linalg.norm(msg.val[self.quaternion_at:self.quaternion_at + 4]))
             if abs(n - 1.0) > 1e-3:
-                raise MessageLayoutError(f"{self.name}: the quaternion {list(self.coords[self.quaternion_at:self.quaternion_at + 4])} "
+                names = list(self.coords[self.quaternion_at:self.quaternion_at + 4])
+                raise MessageLayoutError(f"{self.name}: the quaternion {names} "
                                          f"has norm {n:.4f}, not 1")
 
     def values(self, msg) -> np.ndarray:

@@ -44,8 +44,16 @@ import torch
 from adadex_drake.data.pairs import pairwise_distance
 from adadex_drake.training.errors import TrainingError
 from adadex_drake.training.metrics import mean_quaternion
-from adadex_drake.training.tasks import (TASKS, ClassifierTask, Defaults, Rows, Task, TrainConfig, _position_stats,
-                                        resolve_model_config)
+from adadex_drake.training.tasks import (
+    TASKS,
+    ClassifierTask,
+    Defaults,
+    Rows,
+    Task,
+    TrainConfig,
+    _position_stats,
+    resolve_model_config,
+)
 
 __all__ = ["DIFFUSER_DEFAULTS", "DIFFUSER_MODELS", "DIFFUSER_PRESETS", "DiffuserTask", "DiffuserTrainConfig",
            "EvaluatorTask", "VTEvaluatorTask", "resolve_diffuser_model_config"]

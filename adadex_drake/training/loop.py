@@ -30,12 +30,8 @@ import datetime
 import io
 import json
 import math
-import os
-import platform
 import random
-import subprocess
 import time
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -43,37 +39,16 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from adadex_drake.atomic_io import atomic_path
+from adadex_drake.atomic_io import atomic_path, json_safe, write_json_atomic
 from adadex_drake.models.checkpoints import save_checkpoint
+from adadex_drake.provenance import git_revision, versions
 from adadex_drake.training.errors import DataError, RunMismatchError, TrainingError
 from adadex_drake.training.metrics import plot_curves
 from adadex_drake.training.tasks import Task, TrainConfig, make_task
 
-__all__ = ["STATE_VERSION", "format_summary", "git_revision", "recalibrate_batchnorm", "train", "versions"]
+__all__ = ["STATE_VERSION", "format_summary", "recalibrate_batchnorm", "train"]
 
 STATE_VERSION = 1
-
-
-# ---- provenance --------------------------------------------------------------------------------------
-def git_revision() -> str:
-    """``git rev-parse HEAD`` of the package's checkout, "unknown" when it cannot be read."""
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=os.path.dirname(os.path.abspath(__file__)))
-        rev = out.stdout.strip()
-        return rev if out.returncode == 0 and rev else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
-def versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "torch": str(torch.__version__), "numpy": str(np.__version__)}
-    for dist in ("drake", "diffusers", "zarr", "safetensors"):
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist] = "unknown"
-    return out
 
 
 # ---- atomic files ------------------------------------------------------------------------------------
@@ -83,24 +58,8 @@ def _atomic(path: Path, write, mode: str = "w") -> None:
         write(f)
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.generic, torch.Tensor)):
-        x = x.item() if getattr(x, "ndim", 0) == 0 else x.tolist()
-        return _json_safe(x)
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, str) and type(x) is not str:  # e.g. torch's TorchVersion: plain data only
-        return str(x)
-    return x
-
-
 def _write_json(path: Path, obj) -> None:
-    text = json.dumps(_json_safe(obj), indent=2, allow_nan=False) + "\n"
-    _atomic(path, lambda f: f.write(text))
+    write_json_atomic(path, obj)
 
 
 def _write_csv(path: Path, history: list[dict]) -> None:
@@ -182,8 +141,8 @@ def _fingerprint(task: Task) -> dict:
 
 def _mismatch(old: dict, new: dict) -> list[str]:
     keys = sorted(set(old) | set(new))
-    return [f"{k}: {json.dumps(_json_safe(old.get(k)))} -> {json.dumps(_json_safe(new.get(k)))}"
-            for k in keys if _json_safe(old.get(k)) != _json_safe(new.get(k))]
+    return [f"{k}: {json.dumps(json_safe(old.get(k)))} -> {json.dumps(json_safe(new.get(k)))}"
+            for k in keys if json_safe(old.get(k)) != json_safe(new.get(k))]
 
 
 def _train_epoch(task: Task, model, opt, loader, device, desc: str) -> dict:
@@ -256,7 +215,7 @@ def format_summary(s: dict) -> str:
              f"  data {s['data']['path']}: {s['data']['train_samples']} train / {s['data']['val_samples']} val samples",
              f"  best epoch {s['best_epoch']}: {m} = {_fmt(s['best_value'])}"
              + (f" ({s['baseline_key']} = {_fmt(base)})" if base is not None else ""),
-             f"  final: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in s["final"].items()
+             "  final: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in s["final"].items()
                                       if k.startswith("val_") and isinstance(v, (int, float)))]
     return "\n".join(lines)
 
@@ -457,7 +416,7 @@ def _train_locked(task: Task, cfg: TrainConfig, run_dir: Path, log) -> dict:
             "version": STATE_VERSION, "epoch": epoch, "model": model.state_dict(), "optimizer": opt.state_dict(),
             "rng": _rng_state(), "best_value": best_value, "best_epoch": best_epoch, "best_loss": best_loss,
             "wall_time_s": wall,
-            "history": history, "fingerprint": fingerprint, "summary": _json_safe(summary)})
+            "history": history, "fingerprint": fingerprint, "summary": json_safe(summary)})
         _write_outputs(run_dir, task, history, summary)
         base = baselines.get(task.baseline_key) if task.baseline_key else None
         main = "" if task.main_metric == "val_loss" else f", {task.main_metric} {_fmt(value)}"

@@ -58,11 +58,9 @@ from adadex_drake.data.schema import SchemaError
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models.common import GraspModel
-from adadex_drake.training.ablations import (MODELS, applies_to, classifier_folder_for_adapter, get_ablation,
-                                             run_folder)
+from adadex_drake.training.ablations import MODELS, applies_to, classifier_folder_for_adapter, get_ablation, run_folder
 from adadex_drake.training.errors import DataError, TrainingError
-from adadex_drake.training.metrics import (confusion_matrix, iou_metrics, mean_quaternion, plot_reliability,
-                                           state_errors)
+from adadex_drake.training.metrics import confusion_matrix, iou_metrics, mean_quaternion, plot_reliability, state_errors
 
 __all__ = ["DEFAULTS", "MODEL_PRESETS", "Rows", "Task", "TrainConfig", "dense_tactile_cloud", "make_task",
            "resolve_model_config"]

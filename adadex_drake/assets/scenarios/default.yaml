@@ -25,6 +25,6 @@ tactile:
 sequencer:
   lift_height: 0.2             # m
   hold_time: 1.0               # s
-# hardware: the LCM hardware interface (MakeGraspStation(..., hardware=True), python -m adadex_drake.hardware_sim,
+# hardware: the LCM hardware interface (MakeHardwareStation(...), python -m adadex_drake.hardware_sim,
 # python -m adadex_drake.simulate --hardware); defaults in adadex_drake/hardware_config.py, every field
 # documented in hardware.yaml next to this file.
