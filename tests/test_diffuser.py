@@ -174,7 +174,7 @@ def test_proposer_in_a_diagram_outputs_a_valid_world_grasp():
     s = proposer.get_target_output_port().Eval(pc)
     cands = proposer.get_candidates_output_port().Eval(pc)
     scores = proposer.get_scores_output_port().Eval(pc)
-    assert proposer.last_error == "" and s.shape == (29,) and np.all(np.isfinite(s))
+    assert proposer.get_error_output_port().Eval(pc) == "" and s.shape == (29,) and np.all(np.isfinite(s))
     assert np.linalg.norm(s[3:7]) == pytest.approx(1.0, abs=1e-6)
     assert np.all(s[7:] >= SPEC.lower_limits() - 1e-9) and np.all(s[7:] <= SPEC.upper_limits() + 1e-9)
     assert cands.shape == (8, 29) and scores.shape == (8,)
@@ -193,7 +193,7 @@ def test_proposer_reports_an_empty_cloud_and_refuses_a_tactile_evaluator():
     context = proposer.CreateDefaultContext()
     proposer.get_point_cloud_input_port().FixValue(context, PointCloud(0, XYZ_RGB_FIELDS))
     assert np.all(np.isnan(proposer.get_target_output_port().Eval(context)))
-    assert "points" in proposer.last_error
+    assert "points" in proposer.get_error_output_port().Eval(context)
     with pytest.raises(ValueError, match="vision-only"):
         DiffuserGraspProposer(diffuser, vt)
 
@@ -218,9 +218,8 @@ def test_vt_judge_and_gradient_corrector():
     assert 0.0 <= y <= 1.0
     corrector = EvaluatorGradientCorrector(vt, steps=4, position_step=0.005, rotation_step=0.05, joint_step=0.05)
     new = corrector.propose(p_vt, np.zeros((4, 4), np.float32), state, target)
-    log_p = corrector.last_log["log_p"]
+    ds, log_p = corrector.ascend(p_vt, state, target)
     assert log_p[-1] > log_p[0]  # the ascent raised the evaluator's log-probability of the measured grasp
-    ds = corrector.last_log["correction"]
     assert np.linalg.norm(ds[:3]) <= 4 * 0.005 + 1e-6 and np.linalg.norm(ds[3:6]) <= 4 * 0.05 + 1e-6
     assert np.all(new.j >= SPEC.lower_limits()) and np.all(new.j <= SPEC.upper_limits())
     np.testing.assert_allclose(new.p, target.p + ds[:3])  # the step moves the commanded grasp

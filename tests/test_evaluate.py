@@ -411,12 +411,15 @@ def test_why_the_proposer_gave_no_grasp_is_in_the_reason_and_the_record():
     from adadex_drake.eval.protocol import Trial, episode_record, new_record
 
     class BrokenProposer(LeafSystem):
-        """Reads the cloud, proposes nothing (NaN), and says why, as the learned proposers do."""
+        """Reads the cloud, proposes nothing (NaN), and says why on `proposal.error`, as every proposer does."""
 
         def __init__(self):
             super().__init__()
-            self.last_error = "GraspPoseGeneratorSystem: the pose generator returned non-finite grasps"
             self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
+            self.DeclareAbstractOutputPort(
+                "proposal.error", lambda: AbstractValue.Make(""),
+                lambda context, out: out.set_value("GraspPoseGeneratorSystem: the pose generator returned "
+                                                   "non-finite grasps"))
             self.DeclareVectorOutputPort("target_grasp", 29,
                                          lambda context, out: out.SetFromVector(np.full(29, np.nan)))
 

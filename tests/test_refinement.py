@@ -2,7 +2,7 @@
 
 - Frame C helpers (`systems/object_frame.py`).
 - ContactMapGenerator, GraspPoseGeneratorSystem, GraspClassifierSystem, GraspAdapterSystem with tiny,
-  randomly initialised models (ports, shapes, frames, caching, bad inputs -> NaN + last_error).
+  randomly initialised models (ports, shapes, frames, caching, bad inputs -> NaN + an error port).
 - GraspRefinement against a scripted sequencer (a LeafSystem with the GraspSequencer's decision contract)
   with deterministic judges / correctors, and once against the real GraspSequencer (kinematic: the
   measured state is the commanded one, no physics).
@@ -150,6 +150,8 @@ def test_frame_c_is_the_cloud_centroid_with_world_axes():
 # ---- contact map and pose generator ---------------------------------------------------------------------
 def test_contact_map_generator_runs_the_model_in_frame_c_and_caches():
     model = tiny_contact_map()
+    passes, predict = [], model.predict
+    model.predict = lambda *a: (passes.append(1), predict(*a))[1]  # the count lives in the test, not the System
     cmap = ContactMapGenerator(model)
     ctx = cmap.CreateDefaultContext()
     xyz, rgb = box_cloud()
@@ -164,8 +166,15 @@ def test_contact_map_generator_runs_the_model_in_frame_c_and_caches():
         p_obj = torch.as_tensor(np.c_[xyz - xyz.mean(axis=0), rgb], dtype=torch.float32)[None]
         _, expected = model.predict(p_obj)
     np.testing.assert_allclose(probs, expected[0].numpy(), atol=1e-6)
+    passes.clear()  # (the reference pass above)
     cmap.GetOutputPort("contact_map.labels").Eval(ctx)
-    assert cmap.num_evaluations == 1  # both outputs, twice: one forward pass
+    cmap.GetOutputPort("contact_map.probabilities").Eval(ctx)
+    assert passes == []  # the cached prediction: no forward pass for the same cloud
+    other = cmap.CreateDefaultContext()  # another context has its own cache
+    cmap.get_point_cloud_input_port().FixValue(other, numpy_to_point_cloud(xyz + 0.01, rgb))
+    cmap.GetOutputPort("contact_map.labels").Eval(other)
+    assert len(passes) == 1
+    np.testing.assert_array_equal(cmap.GetOutputPort("contact_map.labels").Eval(ctx), labels)
 
     cmap.get_point_cloud_input_port().FixValue(ctx, PointCloud(0))
     with pytest.raises(ValueError, match="ContactMapGenerator: the object point cloud has 0 points"):
@@ -220,27 +229,61 @@ def test_pose_generator_candidates_are_seeded():
 
 
 def test_pose_generator_bad_cloud_gives_nan_and_a_reason():
-    diagram = gen = LearnedGraspProposer(tiny_contact_map(), tiny_pose_generator())
+    diagram = LearnedGraspProposer(tiny_contact_map(), tiny_pose_generator())
     ctx = diagram.CreateDefaultContext()
     diagram.GetInputPort("object.point_cloud").FixValue(ctx, PointCloud(0))
+    error = diagram.GetOutputPort("proposal.error")
     assert np.all(np.isnan(diagram.GetOutputPort("target_grasp").Eval(ctx)))
-    assert "0 points" in gen.last_error
+    assert "0 points" in error.Eval(ctx) and error.Eval(ctx).startswith("GraspPoseGeneratorSystem: ")
     assert diagram.GetOutputPort("grasp_candidates").Eval(ctx).shape == (0, STATE_DIM)
     xyz, rgb = box_cloud()
     xyz[5] = np.nan
     diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
     assert np.all(np.isnan(diagram.GetOutputPort("target_grasp").Eval(ctx)))
-    assert "non-finite" in gen.last_error
+    assert "non-finite" in error.Eval(ctx)
     # A contact map of another cloud.
     solo = GraspPoseGeneratorSystem(tiny_pose_generator())
     c = solo.CreateDefaultContext()
     solo.get_point_cloud_input_port().FixValue(c, numpy_to_point_cloud(*box_cloud()))
     solo.get_contact_map_input_port().FixValue(c, AbstractValue.Make(np.zeros(5, dtype=np.int64)))
-    assert np.all(np.isnan(solo.get_target_output_port().Eval(c))) and "5 labels" in solo.last_error
+    assert np.all(np.isnan(solo.get_target_output_port().Eval(c)))
+    assert "5 labels" in solo.get_error_output_port().Eval(c)
     # Recovers on a good cloud.
     diagram.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(*box_cloud()))
     assert_valid_state(diagram.GetOutputPort("target_grasp").Eval(ctx))
-    assert gen.last_error == ""
+    assert error.Eval(ctx) == ""
+
+
+def test_two_contexts_of_one_proposer_interleaved_get_what_separate_runs_get():
+    """Every result lives in its Context (Drake cache entries), none on the System: two contexts with
+    different clouds, evaluated in turn, give what each gets alone in a fresh system."""
+    from adadex_drake.systems.heuristic_proposer_system import HeuristicGraspProposerSystem
+
+    clouds = [box_cloud(seed=0), box_cloud(seed=1, centre=P_OBJECT_W + [0.03, 0.02, 0.0], size=(0.05, 0.07, 0.1))]
+    makers = {"learned (regressed)": lambda: LearnedGraspProposer(tiny_contact_map(), tiny_pose_generator()),
+              "heuristic": lambda: HeuristicGraspProposerSystem(table_top_z=0.0)}
+    for name, make in makers.items():
+        alone = []
+        for xyz, rgb in clouds:
+            system = make()
+            ctx = system.CreateDefaultContext()
+            system.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+            alone.append(system.GetOutputPort("target_grasp").Eval(ctx).copy())
+        assert not np.allclose(alone[0], alone[1]), name
+        system = make()
+        contexts = [system.CreateDefaultContext() for _ in clouds]
+        for ctx, (xyz, rgb) in zip(contexts, clouds):
+            system.GetInputPort("object.point_cloud").FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+        for _ in range(2):
+            for ctx, expected in zip(contexts, alone):
+                np.testing.assert_array_equal(system.GetOutputPort("target_grasp").Eval(ctx), expected, err_msg=name)
+                assert system.GetOutputPort("proposal.error").Eval(ctx) == "", name
+        bad = system.CreateDefaultContext()  # a third context's failure touches neither of the others
+        system.GetInputPort("object.point_cloud").FixValue(bad, PointCloud(0))
+        assert np.all(np.isnan(system.GetOutputPort("target_grasp").Eval(bad)))
+        assert system.GetOutputPort("proposal.error").Eval(bad) != ""
+        np.testing.assert_array_equal(system.GetOutputPort("target_grasp").Eval(contexts[0]), alone[0])
+        assert system.GetOutputPort("proposal.error").Eval(contexts[0]) == ""
 
 
 # ---- classifier and adapter systems ----------------------------------------------------------------------
@@ -303,10 +346,11 @@ def test_classifier_system_builds_p_vt_like_the_data_engine():
     rctx = real.CreateDefaultContext()
     fix_visuo_tactile(real, rctx, xyz, rgb)
     y = real.get_probability_output_port().Eval(rctx)
-    assert y.shape == (1,) and 0.0 <= y[0] <= 1.0 and real.last_error == ""
+    assert y.shape == (1,) and 0.0 <= y[0] <= 1.0 and real.get_error_output_port().Eval(rctx) == ""
     # Bad input: NaN and a reason, no crash.
     real.get_point_cloud_input_port().FixValue(rctx, PointCloud(0))
-    assert np.isnan(real.get_probability_output_port().Eval(rctx)[0]) and "0 points" in real.last_error
+    assert np.isnan(real.get_probability_output_port().Eval(rctx)[0])
+    assert "0 points" in real.get_error_output_port().Eval(rctx)
 
 
 @pytest.mark.parametrize("correction_target", ["target", "state"])
@@ -320,7 +364,9 @@ def test_adapter_system_applies_the_correction_in_frame_c(correction_target):
         ctx = system.CreateDefaultContext()
         fix_visuo_tactile(system, ctx, xyz, rgb)
         system.get_current_target_input_port().FixValue(ctx, target_W.to_vector())
-        return system.get_new_target_output_port().Eval(ctx).copy(), system.corrector.last_correction.copy()
+        obs = system.observation(ctx)
+        delta = system.corrector.correction(obs.p_vt, obs.state, state_to_C(target_W, obs.p_WC))
+        return system.get_new_target_output_port().Eval(ctx).copy(), delta
 
     (a, delta), (b, _) = new_target(), new_target()
     assert_valid_state(a)
@@ -676,7 +722,7 @@ def test_learned_proposer_plugs_into_the_pipeline():
     s = proposer.GetOutputPort("target_grasp").Eval(proposer.GetMyContextFromRoot(ctx))
     assert_valid_state(s)
     xyz, _ = point_cloud_to_numpy(pipeline.station.GetOutputPort("object.point_cloud").Eval(st))
-    assert len(xyz) > 100 and proposer.last_error == ""
+    assert len(xyz) > 100 and proposer.GetOutputPort("proposal.error").Eval(proposer.GetMyContextFromRoot(ctx)) == ""
 
 
 def test_abstract_state_clones_are_independent_and_share_only_what_never_changes():

@@ -147,6 +147,10 @@ class AttemptExecutor:
         if rgb.max() > 1.0:
             rgb = rgb / 255.0
         self._observation = Observation(X_WO=X_WO, xyz_W=xyz, rgb=rgb, p_WC=xyz.mean(axis=0))
+        # One reach planner per observation, for the checks here and every attempt's episode (a context
+        # parameter of the sequencer, copied with the rest state).
+        self._planner = self.sequencer.planner_for_cloud(xyz)
+        self.sequencer.provide_planner(self.sequencer.GetMyMutableContextFromRoot(self.context), xyz, self._planner)
         self._rest_context = self.context.Clone()
         return self._observation
 
@@ -159,7 +163,7 @@ class AttemptExecutor:
         wall0 = time.perf_counter()
         target_W = target_W.clamped(self.station.hand.spec)
         try:
-            plan = self.sequencer.planner_for_cloud(obs.xyz_W).plan(target_W)
+            plan = self._planner.plan(target_W)
         except PlanningError as e:
             raise Unreachable(str(e)) from e
 

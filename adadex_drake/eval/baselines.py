@@ -30,6 +30,7 @@ from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.spec import NUM_PADS, HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, HandState
+from adadex_drake.systems.cached_outcome import declare_outcome_cache
 from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
@@ -244,11 +245,12 @@ class AnalyticGraspProposer(LeafSystem):
       target_grasp: (29) world frame: the lowest-energy of `num_candidates` synthesized candidates that pass
         the synthesizer's filter (`SynthesisResult.valid`: mean pad distance and penetration under the
         config's thresholds, hand above the table); NaN when none passes or the cloud is unusable
-        (`last_error` says why; the sequencer reports a planning failure).
+        (`proposal.error` says why; the sequencer reports a planning failure).
+      proposal.error: AbstractValue str: why there is no grasp ("" when there is one).
 
     The hull (`trimesh.convex.convex_hull`) is built in frame C from the camera cloud, never from the true
-    mesh; the table plane is passed to the synthesizer in C. The result is cached on the cloud's contents
-    and seeded with `seed`, so a trial is reproducible.
+    mesh; the table plane is passed to the synthesizer in C. The result is a cache entry of the Context that
+    depends on the cloud only, seeded with `seed`, so a trial is reproducible.
     """
 
     def __init__(self, *, table_top_z: float, num_candidates: int = 16, seed: int = 0, config=None,
@@ -264,17 +266,26 @@ class AnalyticGraspProposer(LeafSystem):
         self.synthesizer = GraspSynthesizer(spec=self.spec, config=config)
         self._cloud = self.DeclareAbstractInputPort("object.point_cloud",
                                                     AbstractValue.Make(PointCloud(0, XYZ_RGB_FIELDS)))
-        self._out = self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc)
-        self._cache_key = None
-        self._cache_value = np.full(STATE_DIM, np.nan)
-        self.last_error = ""
-        self.last_result = None  # the SynthesisResult of the last cloud (frame C), for inspection
+        self._outcome = declare_outcome_cache(
+            self, "analytic proposal", (self._cloud,),
+            lambda c: self.propose(object_cloud_arrays(self._cloud.Eval(c))[0]),
+            lambda: np.full(STATE_DIM, np.nan), errors=(ValueError,))
+        ticket = {self._outcome.ticket()}
+        self._out = self.DeclareVectorOutputPort(
+            "target_grasp", STATE_DIM, lambda c, out: out.SetFromVector(self._outcome.Eval(c).value),
+            prerequisites_of_calc=ticket)
+        self._error_out = self.DeclareAbstractOutputPort(
+            "proposal.error", lambda: AbstractValue.Make(""),
+            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
 
     def get_point_cloud_input_port(self):
         return self._cloud
 
     def get_target_output_port(self):
         return self._out
+
+    def get_error_output_port(self):
+        return self._error_out
 
     def propose(self, xyz_W: np.ndarray) -> np.ndarray:
         """The grasp (29) in W for a cloud (N, 3) in W; raises ValueError when there is none."""
@@ -291,7 +302,6 @@ class AnalyticGraspProposer(LeafSystem):
             raise ValueError("the convex hull of the object cloud is degenerate (flat or open)")
         result = self.synthesizer.synthesize(hull, self.num_candidates, seed=self.seed,
                                              table_z=self.table_top_z - float(p_WC[2]))
-        self.last_result = result
         ok = np.flatnonzero(result.valid)
         if len(ok) == 0:
             raise ValueError(f"none of the {self.num_candidates} synthesized grasps passed the filter "
@@ -299,21 +309,3 @@ class AnalyticGraspProposer(LeafSystem):
                              f"least penetration {result.penetration.min() * 1000:.1f} mm)")
         best = ok[np.argmin(result.energy[ok])]
         return state_from_C(result.states[best], p_WC).clamped(self.spec).to_vector()
-
-    def _calc(self, context, output):
-        try:
-            xyz, _ = object_cloud_arrays(self._cloud.Eval(context))
-            key = content_digest(xyz)
-            if key != self._cache_key:
-                self._cache_key = key
-                try:
-                    self._cache_value = self.propose(xyz)
-                    self.last_error = ""
-                except ValueError as e:
-                    self._cache_value = np.full(STATE_DIM, np.nan)
-                    self.last_error = f"AnalyticGraspProposer: {e}"
-        except ValueError as e:
-            self._cache_key = None
-            self._cache_value = np.full(STATE_DIM, np.nan)
-            self.last_error = f"AnalyticGraspProposer: {e}"
-        output.SetFromVector(self._cache_value)

@@ -29,7 +29,8 @@ from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.models.bps import tactile_features
 from adadex_drake.models.state_torch import apply_correction_torch
-from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
+from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
 __all__ = ["DiffuserGraspProposer", "EvaluatorGradientCorrector", "EvaluatorJudge"]
@@ -52,14 +53,15 @@ class DiffuserGraspProposer(LeafSystem):
     Output ports:
       target_grasp: (29) WORLD frame: the sample with the highest evaluator probability (the first sample
         without an evaluator); clamped to the joint limits, unit quaternion. NaN when the cloud is unusable or
-        the model fails (`last_error` says why; the sequencer reports a planning failure).
+        the model fails (`proposal.error` says why; the sequencer reports a planning failure).
       grasp_candidates: AbstractValue numpy float64 (N, 29), every sample, world frame ((0, 29) on failure).
       grasp_scores: AbstractValue numpy float64 (N,), the evaluator's P(success) of each sample (NaN without
         an evaluator; (0,) on failure).
+      proposal.error: AbstractValue str: why there is no grasp ("" when there is one).
 
     Frame C is the perceived cloud's centroid (axes of W); the samples are drawn in C from a torch generator
-    seeded with ``seed`` for every new cloud, so the same cloud and seed give the same grasps. Results are
-    cached on the cloud's contents.
+    seeded with ``seed`` for every new cloud, so the same cloud and seed give the same grasps. The result is a
+    cache entry of the Context that depends on the cloud only.
     """
 
     def __init__(self, diffuser, evaluator=None, *, num_samples: int = 16, seed: int = 0,
@@ -85,16 +87,24 @@ class DiffuserGraspProposer(LeafSystem):
         self.spec = spec or shadow_hand_spec()
         self._cloud = self.DeclareAbstractInputPort("object.point_cloud",
                                                     AbstractValue.Make(PointCloud(0, XYZ_RGB_FIELDS)))
-        self._target_out = self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc_target)
+        self._outcome = declare_outcome_cache(
+            self, "diffuser samples", (self._cloud,),
+            lambda c: self.propose(object_cloud_arrays(self._cloud.Eval(c))[0]),
+            lambda: (np.zeros((0, STATE_DIM)), np.zeros(0), -1))
+        ticket = {self._outcome.ticket()}
+        self._target_out = self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc_target,
+                                                        prerequisites_of_calc=ticket)
         self._candidates_out = self.DeclareAbstractOutputPort(
             "grasp_candidates", lambda: AbstractValue.Make(np.zeros((0, STATE_DIM))),
-            lambda context, out: out.set_value(self._result(context)[0].copy()))
+            lambda context, out: out.set_value(self._outcome.Eval(context).value[0].copy()),
+            prerequisites_of_calc=ticket)
         self._scores_out = self.DeclareAbstractOutputPort(
             "grasp_scores", lambda: AbstractValue.Make(np.zeros(0)),
-            lambda context, out: out.set_value(self._result(context)[1].copy()))
-        self._cache_key = None
-        self._cache_value = (np.zeros((0, STATE_DIM)), np.zeros(0), -1)
-        self.last_error = ""
+            lambda context, out: out.set_value(self._outcome.Eval(context).value[1].copy()),
+            prerequisites_of_calc=ticket)
+        self._error_out = self.DeclareAbstractOutputPort(
+            "proposal.error", lambda: AbstractValue.Make(""),
+            lambda context, out: out.set_value(self._outcome.Eval(context).error), prerequisites_of_calc=ticket)
 
     # ---- port getters -------------------------------------------------------------------------------
     def get_point_cloud_input_port(self):
@@ -108,6 +118,9 @@ class DiffuserGraspProposer(LeafSystem):
 
     def get_scores_output_port(self):
         return self._scores_out
+
+    def get_error_output_port(self):
+        return self._error_out
 
     # ---- computation --------------------------------------------------------------------------------
     def propose(self, xyz_W: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -130,22 +143,8 @@ class DiffuserGraspProposer(LeafSystem):
         cands = np.stack([state_from_C(s, p_WC).clamped(self.spec).to_vector() for s in s_C])
         return cands, scores, best
 
-    def _result(self, context):
-        try:
-            xyz, _ = object_cloud_arrays(self._cloud.Eval(context))
-            key = content_digest(xyz)
-            if key != self._cache_key:
-                self._cache_value = self.propose(xyz)
-                self._cache_key = key
-                self.last_error = ""
-        except (ValueError, RuntimeError) as e:  # torch raises RuntimeError
-            self.last_error = f"DiffuserGraspProposer: {e}"
-            self._cache_key = None
-            return np.zeros((0, STATE_DIM)), np.zeros(0), -1
-        return self._cache_value
-
     def _calc_target(self, context, output):
-        cands, _, best = self._result(context)
+        cands, _, best = self._outcome.Eval(context).value
         output.SetFromVector(cands[best] if len(cands) else np.full(STATE_DIM, np.nan))
 
 
@@ -212,10 +211,14 @@ class EvaluatorGradientCorrector(_EvaluatorInputs):
         self.steps = int(steps)
         self.step = (float(position_step), float(rotation_step), float(joint_step))
         self.spec = spec or shadow_hand_spec()
-        self.last_log: dict = {}
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
                 target_C: HandState) -> HandState:
+        return target_C.apply_correction(self.ascend(p_vt_C, state_C, target_C)[0], self.spec)
+
+    def ascend(self, p_vt_C: np.ndarray, state_C: HandState, target_C: HandState) -> tuple[np.ndarray, list]:
+        """(the correction Δs (28), the evaluator's log p at each step and after the last) for this
+        observation in C: `steps` normalised gradient steps per group (position, rotation, joints)."""
         bps, touch = self.inputs(p_vt_C)
         ev = self.evaluator
         base = torch.from_numpy(self.grasp(state_C, target_C).to_vector().astype(np.float32))[None]
@@ -238,5 +241,4 @@ class EvaluatorGradientCorrector(_EvaluatorInputs):
         ds = delta[0].double().numpy()
         if not np.all(np.isfinite(ds)):
             raise ValueError("the evaluator's gradient is not finite")
-        self.last_log = {"log_p": logp + [final], "correction": ds}
-        return target_C.apply_correction(ds, self.spec)
+        return ds, logp + [final]

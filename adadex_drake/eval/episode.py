@@ -154,14 +154,11 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
 
 
 def proposer_failure(proposer, target: HandState | None, root_context) -> str:
-    """Why `proposer` gave no grasp ("" when it gave one): its `proposal.error` output in this context when
-    it has one; else the message older proposers keep on the System (`last_error`), read right after the
-    first look."""
-    if target is not None:
-        return ""
-    if proposer.HasOutputPort("proposal.error"):
+    """Why `proposer` gave no grasp ("" when it gave one): its `proposal.error` output in this context
+    (every proposer has one; "" for a system without it)."""
+    if target is None and proposer.HasOutputPort("proposal.error"):
         return str(proposer.GetOutputPort("proposal.error").Eval(proposer.GetMyContextFromRoot(root_context)))
-    return str(getattr(proposer, "last_error", "") or "")
+    return ""
 
 
 def first_grasp_extras(proposer, root_context) -> dict:

@@ -12,17 +12,17 @@ See ``docs/objects.md`` for the frames, the splits and the contact-geometry choi
 
 from adadex_drake.objects.drake_export import (
     COLLISION_MODES,
+    CollisionMode,
     ConvexDecompositionSettings,
     MissingDependencyError,
+    body_name,
 )
 from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, MeshImportError, load_user_mesh
 from adadex_drake.objects.object_model import (
     DEFAULT_FRICTION,
     DEFAULT_MAX_COLLISION_FACES,
     SPLIT_NAMES,
-    CollisionMode,
     ObjectModel,
-    body_name,
 )
 from adadex_drake.objects.procedural import CATEGORIES, MASS_RANGE, CategorySpec, make_object
 from adadex_drake.objects.registry import (

@@ -2,12 +2,12 @@
 
 import numpy as np
 import torch
-from pydrake.common.value import AbstractValue
+from pydrake.common.value import AbstractValue, Value
 from pydrake.perception import PointCloud
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from adadex_drake.models.common import NUM_CLASSES
-from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays
+from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, object_cloud_arrays
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
 __all__ = ["ContactMapGenerator"]
@@ -25,8 +25,8 @@ class ContactMapGenerator(LeafSystem):
       contact_map.probabilities: AbstractValue numpy float32 (N, num_classes), the softmax.
 
     The model runs in frame C (`adadex_drake.systems.object_frame`: the cloud's centroid, world axes), the
-    frame it was trained in. The prediction is cached on the cloud's contents, so the pull-based outputs
-    cost one forward pass per distinct cloud. An empty or non-finite cloud raises a ValueError naming the
+    frame it was trained in. The prediction is a cache entry of the Context that depends on the cloud only,
+    so both outputs cost one forward pass per cloud. An empty or non-finite cloud raises a ValueError naming the
     problem (this system has nothing meaningful to output); `GraspPoseGeneratorSystem` checks the cloud
     first and reports NaN instead.
     """
@@ -41,14 +41,17 @@ class ContactMapGenerator(LeafSystem):
         self.model = model.eval()
         self._cloud = self.DeclareAbstractInputPort("object.point_cloud",
                                                     AbstractValue.Make(PointCloud(0, XYZ_RGB_FIELDS)))
+        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, NUM_CLASSES), dtype=np.float32))
+        self._prediction = self.DeclareCacheEntry(
+            "contact map prediction", ValueProducer(allocate=Value[object](empty).Clone, calc=self._calc_prediction),
+            {self.input_port_ticket(self._cloud.get_index())})
+        ticket = {self._prediction.ticket()}
         self._labels_out = self.DeclareAbstractOutputPort(
-            "contact_map.labels", lambda: AbstractValue.Make(np.zeros(0, dtype=np.int64)), self._calc_labels)
+            "contact_map.labels", lambda: AbstractValue.Make(np.zeros(0, dtype=np.int64)),
+            lambda c, out: out.set_value(self._prediction.Eval(c)[0].copy()), prerequisites_of_calc=ticket)
         self._probs_out = self.DeclareAbstractOutputPort(
-            "contact_map.probabilities",
-            lambda: AbstractValue.Make(np.zeros((0, NUM_CLASSES), dtype=np.float32)), self._calc_probabilities)
-        self._cache_key = None
-        self._cache_value = None
-        self.num_evaluations = 0  # model forward passes so far (the cache's hit rate, for tests)
+            "contact_map.probabilities", lambda: AbstractValue.Make(np.zeros((0, NUM_CLASSES), dtype=np.float32)),
+            lambda c, out: out.set_value(self._prediction.Eval(c)[1].copy()), prerequisites_of_calc=ticket)
 
     # ---- port getters -------------------------------------------------------------------------------
     def get_point_cloud_input_port(self):
@@ -62,27 +65,15 @@ class ContactMapGenerator(LeafSystem):
 
     # ---- computation --------------------------------------------------------------------------------
     def predict(self, xyz_W: np.ndarray, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(labels (N,) int64, probabilities (N, C) float32) for a cloud in W; cached on its contents."""
-        key = content_digest(xyz_W, rgb)
-        if key != self._cache_key:
-            p_obj = np.concatenate([cloud_to_C(xyz_W, cloud_frame(xyz_W)), rgb], axis=1)
-            with torch.no_grad():
-                labels, probs = self.model.predict(torch.as_tensor(p_obj, dtype=torch.float32)[None])
-            self._cache_value = (labels[0].cpu().numpy().astype(np.int64),
-                                 probs[0].cpu().numpy().astype(np.float32))
-            self._cache_key = key
-            self.num_evaluations += 1
-        return self._cache_value
+        """(labels (N,) int64, probabilities (N, C) float32) for a cloud in W (one forward pass)."""
+        p_obj = np.concatenate([cloud_to_C(xyz_W, cloud_frame(xyz_W)), rgb], axis=1)
+        with torch.no_grad():
+            labels, probs = self.model.predict(torch.as_tensor(p_obj, dtype=torch.float32)[None])
+        return labels[0].cpu().numpy().astype(np.int64), probs[0].cpu().numpy().astype(np.float32)
 
-    def _eval(self, context):
+    def _calc_prediction(self, context, value):
         try:
             xyz, rgb = object_cloud_arrays(self._cloud.Eval(context))
         except ValueError as e:
             raise ValueError(f"ContactMapGenerator: {e}") from None
-        return self.predict(xyz, rgb)
-
-    def _calc_labels(self, context, output):
-        output.set_value(self._eval(context)[0].copy())
-
-    def _calc_probabilities(self, context, output):
-        output.set_value(self._eval(context)[1].copy())
+        value.set_value(self.predict(xyz, rgb))

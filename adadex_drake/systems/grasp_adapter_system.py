@@ -2,9 +2,11 @@
 
 import numpy as np
 import torch
+from pydrake.common.value import AbstractValue
 
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
+from adadex_drake.systems.cached_outcome import declare_outcome_cache
 from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs
 from adadex_drake.systems.object_frame import content_digest, state_from_C, state_to_C
 from adadex_drake.tactile_config import TactileConfig
@@ -21,8 +23,8 @@ class AdapterCorrector:
     applied to the commanded grasp (``correction_target="target"``: the models are trained on corrections
     between commanded grasps, `target_correction`) or to the measured state (``"state"``), clamped to the
     joint limits. Sampling is seeded from ``seed`` and a digest of the inputs, so the same observation
-    always gives the same correction and different observations (iterations) different noise.
-    `last_correction` keeps the last Δs (28).
+    always gives the same correction and different observations (iterations) different noise
+    (`correction` gives the Δs that `propose` applies).
     """
 
     def __init__(self, model: torch.nn.Module, *, seed: int = 0, correction_target: str = "target",
@@ -34,7 +36,6 @@ class AdapterCorrector:
         self.correction_target = correction_target
         self.num_steps = num_steps
         self.spec = spec or shadow_hand_spec()
-        self.last_correction = np.zeros(CORRECTION_DIM)
 
     def sample_correction(self, p_vt_C: np.ndarray, state_C: HandState, *, key: int,
                           target_C: HandState | None = None) -> np.ndarray:
@@ -52,12 +53,15 @@ class AdapterCorrector:
                              f"{bool(np.all(np.isfinite(delta)))})")
         return delta
 
+    def correction(self, p_vt_C: np.ndarray, state_C: HandState, target_C: HandState) -> np.ndarray:
+        """Δs (28) for this observation (C), its noise seeded from the inputs' digest."""
+        key = content_digest(p_vt_C, state_C.to_vector(), target_C.to_vector())
+        return self.sample_correction(p_vt_C, state_C, key=key, target_C=target_C)
+
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
                 target_C: HandState) -> HandState:
         """The next grasp target in C."""
-        key = content_digest(p_vt_C, state_C.to_vector(), target_C.to_vector())
-        delta = self.sample_correction(p_vt_C, state_C, key=key, target_C=target_C)
-        self.last_correction = delta
+        delta = self.correction(p_vt_C, state_C, target_C)
         base = target_C if self.correction_target == "target" else state_C
         return base.apply_correction(delta, self.spec)
 
@@ -80,11 +84,13 @@ class GraspAdapterSystem(VisuoTactileInputs):
       grasp.current_target: (29) the grasp being executed (the sequencer's target), world frame.
     Output ports:
       adapter.new_target: (29) the corrected target, world frame; NaN on malformed inputs or a model
-        failure (`last_error` says why).
+        failure (`adapter.error` says why).
+      adapter.error: AbstractValue str: why there is no new target ("" when there is one).
 
     Everything is computed in frame C (`visuo_tactile_in_C`, the training records' frame) and the result
     converted back to W. Deterministic for the same context: the sampling seed is derived from ``seed``
-    and the inputs' contents (see `AdapterCorrector`); cached on them.
+    and the inputs' contents (see `AdapterCorrector`); the new target is a cache entry of the Context that
+    depends on the seven inputs only.
     """
 
     def __init__(self, model, mapping_radius: float = TactileConfig().mapping_radius, seed: int = 0,
@@ -101,10 +107,16 @@ class GraspAdapterSystem(VisuoTactileInputs):
             raise ValueError(f"correction_target must be one of {CORRECTION_TARGETS}, got {correction_target!r}")
         self.corrector = as_corrector(model, seed=seed, correction_target=correction_target)
         self._current = self.DeclareVectorInputPort("grasp.current_target", STATE_DIM)
-        self._new_out = self.DeclareVectorOutputPort("adapter.new_target", STATE_DIM, self._calc_new_target)
-        self._cache_key = None
-        self._cache_value = np.full(STATE_DIM, np.nan)
-        self.last_error = ""
+        self._outcome = declare_outcome_cache(
+            self, "adapter new target", (*self.visuo_tactile_input_ports(), self._current), self._compute_new_target,
+            lambda: np.full(STATE_DIM, np.nan))
+        ticket = {self._outcome.ticket()}
+        self._new_out = self.DeclareVectorOutputPort(
+            "adapter.new_target", STATE_DIM, lambda c, out: out.SetFromVector(self._outcome.Eval(c).value),
+            prerequisites_of_calc=ticket)
+        self._error_out = self.DeclareAbstractOutputPort(
+            "adapter.error", lambda: AbstractValue.Make(""),
+            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
 
     def get_current_target_input_port(self):
         return self._current
@@ -112,20 +124,12 @@ class GraspAdapterSystem(VisuoTactileInputs):
     def get_new_target_output_port(self):
         return self._new_out
 
-    def _calc_new_target(self, context, output):
-        try:
-            cloud = self.read_object_cloud(context)
-            target_W = np.asarray(self._current.Eval(context), dtype=np.float64).copy()
-            key = self.input_digest(context, cloud, target_W)
-            if key != self._cache_key:
-                obs = self.observation(context, cloud)
-                target_C = state_to_C(target_W, obs.p_WC)
-                new_C = self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C)
-                new_W = state_from_C(new_C, obs.p_WC).to_vector()
-                self._cache_value, self._cache_key, self.last_error = new_W, key, ""
-            value = self._cache_value
-        except (ValueError, RuntimeError) as e:
-            self.last_error = f"GraspAdapterSystem: {e}"
-            self._cache_key = None
-            value = np.full(STATE_DIM, np.nan)
-        output.SetFromVector(value)
+    def get_error_output_port(self):
+        return self._error_out
+
+    def _compute_new_target(self, context) -> np.ndarray:
+        obs = self.observation(context)
+        target_W = np.asarray(self._current.Eval(context), dtype=np.float64).copy()
+        target_C = state_to_C(target_W, obs.p_WC)
+        new_C = self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C)
+        return state_from_C(new_C, obs.p_WC).to_vector()

@@ -13,9 +13,9 @@ from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.hand.state import STATE_DIM, HandState
+from adadex_drake.systems.cached_outcome import declare_outcome_cache
 from adadex_drake.systems.object_frame import (
     VisuoTactileObservation,
-    content_digest,
     object_cloud_arrays,
     visuo_tactile_in_C,
 )
@@ -94,6 +94,11 @@ class VisuoTactileInputs(LeafSystem):
     def get_measured_state_input_port(self):
         return self._measured
 
+    def visuo_tactile_input_ports(self) -> tuple:
+        """The six input ports the observation is made of."""
+        return (self._cloud, self._in_contact, self._intensity, self._contact_points, self._hand_cloud,
+                self._measured)
+
     # ---- observation --------------------------------------------------------------------------------
     def read_object_cloud(self, context) -> tuple[np.ndarray, np.ndarray]:
         """(xyz_W (N, 3), rgb (N, 3)) of the object cloud input; ValueError if it is empty or non-finite."""
@@ -105,11 +110,6 @@ class VisuoTactileInputs(LeafSystem):
                 np.asarray(self._contact_points.Eval(context), dtype=np.float64).copy(),
                 np.asarray(self._hand_cloud.Eval(context), dtype=np.float64).copy(),
                 np.asarray(self._measured.Eval(context), dtype=np.float64).copy())
-
-    def input_digest(self, context, cloud: tuple[np.ndarray, np.ndarray] | None = None, *extra) -> int:
-        """A digest of everything the observation depends on (plus ``extra`` arrays): cache keys and seeds."""
-        xyz, rgb = cloud if cloud is not None else self.read_object_cloud(context)
-        return content_digest(xyz, rgb, *self._tactile_vectors(context), *extra)
 
     def observation(self, context, cloud: tuple[np.ndarray, np.ndarray] | None = None) -> VisuoTactileObservation:
         """P_vt, hand cloud and measured state in C, from the inputs (or from ``cloud`` = (xyz_W, rgb)).
@@ -128,10 +128,12 @@ class GraspClassifierSystem(VisuoTactileInputs):
       tactile.contact_points_W, hand.point_cloud, hand.state_estimated), world frame.
     Output ports:
       classifier.probability: (1) P(success) in [0, 1]; NaN when the inputs are malformed or the model
-        fails (`last_error` says why).
+        fails (`classifier.error` says why).
+      classifier.error: AbstractValue str: why there is no probability ("" when there is one).
 
     The observation is expressed in frame C exactly as the training records are (`visuo_tactile_in_C`).
-    Pull-based and cached on the inputs' contents. Note that C is the centroid of the *connected* cloud:
+    Pull-based; the probability is a cache entry of the Context that depends on the six inputs only. Note
+    that C is the centroid of the *connected* cloud:
     feed the cloud seen at rest (as the data engine does), not one re-rendered with the hand in view.
     """
 
@@ -144,27 +146,25 @@ class GraspClassifierSystem(VisuoTactileInputs):
         """
         super().__init__(mapping_radius)
         self.judge = as_judge(model)
-        self._prob_out = self.DeclareVectorOutputPort("classifier.probability", 1, self._calc_probability)
-        self._cache_key = None
-        self._cache_value = np.nan
-        self.last_error = ""
+        self._outcome = declare_outcome_cache(self, "classifier probability", self.visuo_tactile_input_ports(),
+                                              self._compute_probability, lambda: np.nan)
+        ticket = {self._outcome.ticket()}
+        self._prob_out = self.DeclareVectorOutputPort(
+            "classifier.probability", 1, lambda c, out: out.SetAtIndex(0, self._outcome.Eval(c).value),
+            prerequisites_of_calc=ticket)
+        self._error_out = self.DeclareAbstractOutputPort(
+            "classifier.error", lambda: AbstractValue.Make(""),
+            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
 
     def get_probability_output_port(self):
         return self._prob_out
 
-    def _calc_probability(self, context, output):
-        try:
-            cloud = self.read_object_cloud(context)
-            key = self.input_digest(context, cloud)
-            if key != self._cache_key:
-                obs = self.observation(context, cloud)
-                y = float(self.judge.probability(obs.p_vt, obs.hand_cloud, obs.state))
-                if not 0.0 <= y <= 1.0:
-                    raise ValueError(f"the classifier returned {y}, not a probability")
-                self._cache_value, self._cache_key, self.last_error = y, key, ""
-            y = self._cache_value
-        except (ValueError, RuntimeError) as e:
-            self.last_error = f"GraspClassifierSystem: {e}"
-            self._cache_key = None
-            y = np.nan
-        output.SetAtIndex(0, y)
+    def get_error_output_port(self):
+        return self._error_out
+
+    def _compute_probability(self, context) -> float:
+        obs = self.observation(context)
+        y = float(self.judge.probability(obs.p_vt, obs.hand_cloud, obs.state))
+        if not 0.0 <= y <= 1.0:
+            raise ValueError(f"the classifier returned {y}, not a probability")
+        return y

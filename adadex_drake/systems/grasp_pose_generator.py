@@ -15,9 +15,10 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM
+from adadex_drake.systems.cached_outcome import declare_outcome_cache
 from adadex_drake.systems.contact_map_generator import ContactMapGenerator
 from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
-from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
+from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
 __all__ = ["GraspPoseGeneratorSystem", "LearnedGraspProposer"]
@@ -32,15 +33,17 @@ class GraspPoseGeneratorSystem(LeafSystem):
         not read (may stay unconnected) by a model built with ``use_contact_map=False``.
     Output ports:
       target_grasp: s0 (29), WORLD frame: the first candidate. NaN when the model fails or the inputs
-        are bad; `last_error` then says why (the sequencer reports a NaN target as a planning failure).
+        are bad; `proposal.error` then says why (the sequencer reports a NaN target as a planning failure).
       grasp_candidates: AbstractValue numpy float64 (K, 29), all candidates, world frame ((0, 29) on
         failure).
+      proposal.error: AbstractValue str: why there is no grasp ("" when there is one).
 
     The model works in frame C (`adadex_drake.systems.object_frame`); its outputs are converted to W with
     p_WC. With ``num_candidates == 1`` the output is the model's deterministic grasp (`forward`; a CVAE
     decodes its prior mean). With ``num_candidates > 1`` (a CVAE only) K grasps are drawn by
     `GraspPoseGenerator.sample` from a torch generator seeded with ``seed`` for every new cloud, so the
-    same cloud and seed give the same candidates. Results are cached on the inputs' contents.
+    same cloud and seed give the same candidates. The candidates are a cache entry of the Context that
+depends on the two inputs only (`systems.cached_outcome`).
     """
 
     def __init__(self, model: torch.nn.Module, *, num_candidates: int = 1, seed: int = 0,
@@ -67,12 +70,17 @@ class GraspPoseGeneratorSystem(LeafSystem):
                                                     AbstractValue.Make(PointCloud(0, XYZ_RGB_FIELDS)))
         self._labels = self.DeclareAbstractInputPort("contact_map.labels",
                                                      AbstractValue.Make(np.zeros(0, dtype=np.int64)))
-        self._target_out = self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc_target)
+        self._outcome = declare_outcome_cache(self, "pose generator candidates", (self._cloud, self._labels),
+                                              self._compute_candidates, lambda: np.zeros((0, STATE_DIM)))
+        ticket = {self._outcome.ticket()}
+        self._target_out = self.DeclareVectorOutputPort("target_grasp", STATE_DIM, self._calc_target,
+                                                        prerequisites_of_calc=ticket)
         self._candidates_out = self.DeclareAbstractOutputPort(
-            "grasp_candidates", lambda: AbstractValue.Make(np.zeros((0, STATE_DIM))), self._calc_candidates)
-        self._cache_key = None
-        self._cache_value = np.zeros((0, STATE_DIM))
-        self.last_error = ""
+            "grasp_candidates", lambda: AbstractValue.Make(np.zeros((0, STATE_DIM))),
+            lambda c, out: out.set_value(self._outcome.Eval(c).value.copy()), prerequisites_of_calc=ticket)
+        self._error_out = self.DeclareAbstractOutputPort(
+            "proposal.error", lambda: AbstractValue.Make(""),
+            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
 
     # ---- port getters -------------------------------------------------------------------------------
     def get_point_cloud_input_port(self):
@@ -86,6 +94,9 @@ class GraspPoseGeneratorSystem(LeafSystem):
 
     def get_candidates_output_port(self):
         return self._candidates_out
+
+    def get_error_output_port(self):
+        return self._error_out
 
     # ---- computation --------------------------------------------------------------------------------
     def propose(self, xyz_W: np.ndarray, rgb: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
@@ -110,36 +121,18 @@ class GraspPoseGeneratorSystem(LeafSystem):
             raise ValueError("the pose generator returned non-finite grasps")
         return np.stack([state_from_C(s, p_WC).clamped(self.spec).to_vector() for s in s_C])
 
-    def _candidates(self, context) -> np.ndarray:
-        try:
-            xyz, rgb = object_cloud_arrays(self._cloud.Eval(context))
-        except ValueError as e:
-            self.last_error = f"GraspPoseGeneratorSystem: {e}"
-            self._cache_key = None
-            return np.zeros((0, STATE_DIM))
-        try:
-            labels = None
-            if self._uses_map:
-                if not self._labels.HasValue(context):
-                    raise ValueError("input port contact_map.labels is not connected")
-                labels = np.asarray(self._labels.Eval(context))
-            key = content_digest(xyz, rgb, labels if labels is not None else np.zeros(0))
-            if key != self._cache_key:
-                self._cache_value = self.propose(xyz, rgb, labels)
-                self._cache_key = key
-                self.last_error = ""
-        except (ValueError, RuntimeError) as e:  # torch raises RuntimeError
-            self.last_error = f"GraspPoseGeneratorSystem: {e}"
-            self._cache_key = None
-            return np.zeros((0, STATE_DIM))
-        return self._cache_value
+    def _compute_candidates(self, context) -> np.ndarray:
+        xyz, rgb = object_cloud_arrays(self._cloud.Eval(context))
+        labels = None
+        if self._uses_map:
+            if not self._labels.HasValue(context):
+                raise ValueError("input port contact_map.labels is not connected")
+            labels = np.asarray(self._labels.Eval(context))
+        return self.propose(xyz, rgb, labels)
 
     def _calc_target(self, context, output):
-        c = self._candidates(context)
+        c = self._outcome.Eval(context).value
         output.SetFromVector(c[0] if len(c) else np.full(STATE_DIM, np.nan))
-
-    def _calc_candidates(self, context, output):
-        output.set_value(self._candidates(context).copy())
 
 
 class LearnedGraspProposer(Diagram):
@@ -156,7 +149,7 @@ class LearnedGraspProposer(Diagram):
       grasp_candidates: AbstractValue numpy (K, 29), world frame.
       contact_map.labels: AbstractValue numpy int64 (N,), the contact map (the unconditional prediction's
         argmax; with the decoder, the chosen grasp's map), for display.
-      proposal.error: AbstractValue str, only with the decoder (without it, `last_error`).
+      proposal.error: AbstractValue str: why there is no grasp ("" when there is one).
       proposal: AbstractValue `MapGraspProposal` (ranked candidates, sources, scores), only with the decoder.
     """
 
@@ -182,6 +175,7 @@ class LearnedGraspProposer(Diagram):
             builder.ExportOutput(self.pose_generator.get_target_output_port(), "target_grasp")
             builder.ExportOutput(self.pose_generator.get_candidates_output_port(), "grasp_candidates")
             builder.ExportOutput(self.contact_map.get_labels_output_port(), "contact_map.labels")
+            builder.ExportOutput(self.pose_generator.get_error_output_port(), "proposal.error")
         else:
             if table_top_z is None:
                 raise ValueError("LearnedGraspProposer: a decoder needs table_top_z")
@@ -198,8 +192,3 @@ class LearnedGraspProposer(Diagram):
             builder.ExportOutput(self.decoder.get_error_output_port(), "proposal.error")
             builder.ExportOutput(self.decoder.get_proposal_output_port(), "proposal")
         builder.BuildInto(self)
-
-    @property
-    def last_error(self) -> str:
-        """The pose generator's last error (the regression path; with the decoder read `proposal.error`)."""
-        return self.pose_generator.last_error

@@ -114,10 +114,27 @@ class _Memory:
     segment: _Segment | None = None
     segment_start_time: float = 0.0
     segment_start_state: HandState | None = None
+    planner: ReachPlanner | None = None  # the episode's planner, for re-grasps (shared by copies: a memo only)
 
     def __deepcopy__(self, memo):
         return _Memory(status=copy.deepcopy(self.status, memo), queue=list(self.queue), segment=self.segment,
-                       segment_start_time=self.segment_start_time, segment_start_state=self.segment_start_state)
+                       segment_start_time=self.segment_start_time, segment_start_state=self.segment_start_state,
+                       planner=self.planner)
+
+
+@dataclass(frozen=True)
+class _ProvidedPlanner:
+    """A planner built outside for one cloud (`GraspSequencer.provide_planner`): key = the cloud's digest."""
+
+    planner: ReachPlanner | None = None
+    key: int | None = None
+
+    def __deepcopy__(self, memo):
+        return self  # frozen, and the planner is a memo of plans for one cloud: clones share it
+
+
+def _cloud_key(xyz_W: np.ndarray) -> int:
+    return hash(np.ascontiguousarray(xyz_W, dtype=np.float64).tobytes())
 
 
 class GraspSequencer(LeafSystem):
@@ -140,14 +157,13 @@ class GraspSequencer(LeafSystem):
         self.spec = spec or shadow_hand_spec()
         self._table_top_z = table_top_z
         self._kinematics = PadKinematics(self.spec)  # for the squeeze (closing) targets
-        self._planner = None
-        self._planner_key = None
         self._target = self.DeclareVectorInputPort("target_grasp", STATE_DIM)
         self._measured = self.DeclareVectorInputPort("hand.state_estimated", STATE_DIM)
         self._cloud = self.DeclareAbstractInputPort("object.point_cloud", AbstractValue.Make(PointCloud()))
         self._decision = self.DeclareVectorInputPort("decision", 1 + STATE_DIM)
         self._desired_index = self.DeclareDiscreteState(STATE_DIM)
         self._memory_index = self.DeclareAbstractState(AbstractValue.Make(_Memory()))
+        self._provided_index = self.DeclareAbstractParameter(AbstractValue.Make(_ProvidedPlanner()))
         self._desired_out = self.DeclareStateOutputPort("hand.desired_state", self._desired_index)
         self._mode_out = self.DeclareVectorOutputPort("sequencer.mode", 1, self._calc_mode)
         self._status_out = self.DeclareAbstractOutputPort(
@@ -188,18 +204,25 @@ class GraspSequencer(LeafSystem):
         output.set_value(copy.deepcopy(self._memory(context).status))
 
     def planner_for_cloud(self, xyz_W: np.ndarray) -> ReachPlanner:
-        """The reach planner for an object cloud (N, 3), world frame; rebuilt only when the cloud changes.
-
-        Raises ValueError for a cloud with fewer than 4 finite points.
-        """
+        """A new reach planner (~0.4 s to build) for an object cloud (N, 3), world frame, with this
+        sequencer's settings. Raises ValueError for a cloud with fewer than 4 finite points."""
         xyz_W = np.ascontiguousarray(xyz_W, dtype=np.float64)
         if len(xyz_W) < 4 or not np.all(np.isfinite(xyz_W)):
             raise ValueError(f"object point cloud has {len(xyz_W)} usable points")
-        key = hash(xyz_W.tobytes())
-        if self._planner is None or key != self._planner_key:
-            self._planner = ReachPlanner(xyz_W, self._table_top_z, config=self.config.reach, spec=self.spec)
-            self._planner_key = key
-        return self._planner
+        return ReachPlanner(xyz_W, self._table_top_z, config=self.config.reach, spec=self.spec)
+
+    def provide_planner(self, context, xyz_W: np.ndarray, planner: ReachPlanner) -> None:
+        """Lets this context's episodes use `planner` (built by `planner_for_cloud(xyz_W)`) when the cloud
+        they read is `xyz_W`, instead of building their own (the data engine runs many attempts on one
+        cloud). Stored as a parameter of the context."""
+        context.get_mutable_abstract_parameter(self._provided_index).set_value(
+            _ProvidedPlanner(planner, _cloud_key(xyz_W)))
+
+    def _planner_for(self, context, xyz_W: np.ndarray) -> ReachPlanner:
+        provided = context.get_abstract_parameter(self._provided_index).get_value()
+        if provided.planner is not None and provided.key == _cloud_key(xyz_W):
+            return provided.planner
+        return self.planner_for_cloud(xyz_W)
 
     # ---- updates ------------------------------------------------------------------------------------
     def _initialize(self, context, state):
@@ -258,8 +281,8 @@ class GraspSequencer(LeafSystem):
                 if not np.all(np.isfinite(target_vector)):
                     raise ValueError("no grasp target (the proposer found none)")
                 target = HandState.from_vector(target_vector).clamped(self.spec)
-                planner = self.planner_for_cloud(self._cloud.Eval(context).xyzs().T)
-                self._start_queue(memory, t, start, self._grasp_segments(planner, start, target, memory))
+                memory.planner = self._planner_for(context, self._cloud.Eval(context).xyzs().T)
+                self._start_queue(memory, t, start, self._grasp_segments(memory.planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
         elif memory.segment is not None:
@@ -306,7 +329,7 @@ class GraspSequencer(LeafSystem):
                 retreated = HandState(desired.p + cfg.reach.backoff * away_W, desired.q, released.j)
                 segments = [_Segment(Mode.RELEASE, cfg.release_time, released),
                             _Segment(Mode.RETREAT, cfg.approach_time, retreated)]
-                segments += self._grasp_segments(self._planner, retreated, target, memory)
+                segments += self._grasp_segments(memory.planner, retreated, target, memory)
                 memory.status.regrasps += 1
                 self._start_queue(memory, t, desired, segments)
             except (PlanningError, ValueError) as e:
