@@ -12,7 +12,9 @@ worker has reached its limit (CPython gh-115634; seen here twice, at exactly 2 x
 
 Processes are spawned, not forked: Drake, VTK and torch hold threads and GL state that do not survive a
 fork. Workers ignore Ctrl-C; on an interrupt (or the consumer closing the generator) this module stops the
-processes it started, so their unfinished tasks are simply not yielded and a rerun redoes them.
+processes it started, so their unfinished tasks are simply not yielded and a rerun redoes them. A worker
+whose parent dies without that clean-up (SIGTERM, SIGKILL, a crash) exits within a second: an orphan
+would go on writing results beside the rerun that redoes its task.
 """
 
 from __future__ import annotations
@@ -28,9 +30,31 @@ def one_torch_thread():
     torch.set_num_threads(1)
 
 
-def _ignore_sigint_then(initializer, initargs):
+def _exit_when_orphaned(parent_pid: int, *, poll_s: float = 1.0, getppid=None, exit_process=None,
+                        sleep=None, max_polls: int | None = None) -> None:
+    """Polls the parent's pid every `poll_s` seconds and exits this process (status 1) once it changed (the
+    parent died and the process was re-parented). The callables are injectable for tests."""
+    import os
+    import time
+    getppid = getppid or os.getppid
+    exit_process = exit_process or os._exit
+    sleep = sleep or time.sleep
+    polls = 0
+    while max_polls is None or polls < max_polls:
+        if getppid() != parent_pid:
+            exit_process(1)
+            return
+        sleep(poll_s)
+        polls += 1
+
+
+def _ignore_sigint_then(initializer, initargs, parent_pid=None):
     import signal
+    import threading
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is not None:
+        threading.Thread(target=_exit_when_orphaned, args=(parent_pid,), daemon=True,
+                         name="exit-when-orphaned").start()
     if initializer is not None:
         initializer(*initargs)
 
@@ -49,8 +73,9 @@ def run_in_worker_processes(fn, tasks: list, *, workers: int, tasks_per_worker: 
 
 
 def _run_one_pool(fn, tasks, workers, initializer, initargs):
+    import os
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                               initializer=_ignore_sigint_then, initargs=(initializer, initargs))
+                               initializer=_ignore_sigint_then, initargs=(initializer, initargs, os.getpid()))
     try:
         futures = [pool.submit(fn, t) for t in tasks]
         for f in as_completed(futures):
