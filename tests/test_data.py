@@ -208,6 +208,7 @@ def _write_cfg(tmp_path):
     return cfg
 
 
+@pytest.mark.subprocess
 def test_collect_resumes_after_a_kill_without_loss_or_duplicates(tmp_path):
     out = tmp_path / "kill.zarr"
     cfg = _write_cfg(tmp_path)
@@ -264,7 +265,8 @@ def test_datasets_split_by_object(tmp_path):
 
 
 def test_ray_gives_the_same_records_as_the_process_pool(tmp_path):
-    ray = pytest.importorskip("ray")
+    import ray  # a test dependency (pyproject [test])
+
     scenario = _scenario()
     cfg = CollectConfig(attempts_per_shard=2, heuristic_per_shard=1, synthesis_per_shard=0)
     results = {}

@@ -178,11 +178,19 @@ def _tiny_weights(folder: Path, ablations=()) -> Path:
 
 
 def test_every_method_is_registered_with_its_name():
-    for name in ("heuristic", "no-adaptation", "adadexgrasp", "resample-cl", "intuitive-closed-loop", "analytic",
-                 "diffuser", "diffuser-vt", "ppo", "ablation-cid-generation", "ablation-cid-adaptation",
-                 "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
-                 "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation"):
-        assert METHODS[name].name == name
+    """The registry is exactly the documented methods (adding or removing one must update this list), each
+    describing itself, the closed-loop ones with a refinement and the ablations with their training rule."""
+    names = {"heuristic", "no-adaptation", "adadexgrasp", "resample-cl", "intuitive-closed-loop", "analytic",
+             "diffuser", "diffuser-vt", "ppo", "ablation-cid-generation", "ablation-cid-adaptation",
+             "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
+             "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation",
+             "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
+             "intuitive-closed-loop-learned"}
+    assert set(METHODS) == names
+    for name, spec in METHODS.items():
+        assert spec.name == name and len(spec.description) > 10, name
+    assert METHODS["adadexgrasp"].closed_loop and not METHODS["no-adaptation"].closed_loop
+    assert METHODS["heuristic"].models == () and set(METHODS["adadexgrasp"].models) >= {"cmap", "pose", "classifier"}
     check_method("diffuser", MethodContext())  # the shipped weights include the DexDiffuser baselines
     with pytest.raises(MethodError, match="unknown method 'adadex'.*adadexgrasp"):
         check_method("adadex", MethodContext())
@@ -450,6 +458,7 @@ def heuristic_run(tmp_path_factory):
     return out, args, proc
 
 
+@pytest.mark.subprocess
 def test_cli_writes_trials_and_the_report(heuristic_run):
     out, _, proc = heuristic_run
     recs = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
@@ -475,8 +484,13 @@ def test_cli_writes_trials_and_the_report(heuristic_run):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_cli_resumes_after_a_truncated_line_without_rerunning_finished_trials(heuristic_run):
-    out, args, _ = heuristic_run
+@pytest.mark.subprocess
+def test_cli_resumes_after_a_truncated_line_without_rerunning_finished_trials(heuristic_run, tmp_path):
+    import shutil
+    src, args, _ = heuristic_run
+    out = tmp_path / "resumed"  # a copy: the module's run stays as it was for the other tests
+    shutil.copytree(src, out)
+    args = tuple(str(out) if a == str(src) else a for a in args)
     log = out / "trials.jsonl"
     lines = log.read_text().splitlines(keepends=True)
     first = json.loads(lines[0])
@@ -495,6 +509,7 @@ def test_cli_resumes_after_a_truncated_line_without_rerunning_finished_trials(he
     assert proc.returncode == 2 and "seed" in proc.stderr
 
 
+@pytest.mark.subprocess
 def test_merge_combines_runs_into_one_report_and_refuses_incomparable_ones(heuristic_run, tmp_path, capsys):
     """Two runs of the same settings (trial 0 in one, trials 0 and 1 in the other) merge into one report
     with each trial once; a source with another seed, or with the same trial's outcome flipped, is refused."""
@@ -532,6 +547,7 @@ def test_merge_combines_runs_into_one_report_and_refuses_incomparable_ones(heuri
     assert not (tmp_path / "y" / "trials.jsonl").exists()
 
 
+@pytest.mark.subprocess
 def test_cli_rejects_unknown_methods_and_missing_weights(tmp_path, capsys):
     from adadex_drake.evaluate import main
     assert main(["--method", "heuristic,grasp-everything", "--out", str(tmp_path / "a")]) == 2
@@ -544,6 +560,7 @@ def test_cli_rejects_unknown_methods_and_missing_weights(tmp_path, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()  # failed before creating anything
 
 
+@pytest.mark.subprocess
 def test_cli_strict_stops_at_a_mesh_that_cannot_be_imported(tmp_path, capsys):
     import trimesh
 
@@ -562,6 +579,7 @@ def test_cli_strict_stops_at_a_mesh_that_cannot_be_imported(tmp_path, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+@pytest.mark.subprocess
 def test_retry_errors_reruns_only_the_trials_that_raised(heuristic_run, tmp_path):
     """A trial recorded with an error is kept as done on a plain resume, and rerun (its record replaced) with
     --retry-errors; the other trial is not touched."""

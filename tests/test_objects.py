@@ -436,7 +436,6 @@ def test_convex_modes_declare_convex_pieces(tmp_path: Path) -> None:
     assert not inspector.GetProximityProperties(geometry).HasProperty("hydroelastic", "compliance_type")
 
     # CoACD on an L-shaped block is quick (~0.2 s): it must split the L into several convex parts.
-    pytest.importorskip("coacd")
     pieces_sdf = model.write_drake_model(tmp_path, collision="convex_decomposition")
     _, plant, scene_graph, _ = _load_into_plant(pieces_sdf)
     inspector = scene_graph.model_inspector()

@@ -4,13 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-gym = pytest.importorskip("gymnasium")
-
-from adadex_drake.hand.state import HandState  # noqa: E402
-from adadex_drake.rl.config import EnvConfig, RewardConfig, load_rl_config  # noqa: E402
-from adadex_drake.rl.env import GraspEnv  # noqa: E402
-from adadex_drake.rl.observation import basis_points, object_features, obs_dim, obs_layout  # noqa: E402
-from adadex_drake.rl.reward import grasp_reward  # noqa: E402
+from adadex_drake.hand.state import HandState
+from adadex_drake.rl.config import EnvConfig, RewardConfig, load_rl_config
+from adadex_drake.rl.env import GraspEnv
+from adadex_drake.rl.observation import basis_points, object_features, obs_dim, obs_layout
+from adadex_drake.rl.reward import grasp_reward
 
 torch.set_num_threads(1)
 

@@ -13,14 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("gymnasium")
-pytest.importorskip("stable_baselines3")
-
-from adadex_drake.rl.config import EnvConfig, load_rl_config  # noqa: E402
-from adadex_drake.rl.env import GraspEnv  # noqa: E402
-from adadex_drake.rl.expert import ExpertConfig, ScriptedGraspExpert  # noqa: E402
-from adadex_drake.rl.observation import obs_dim, obs_slices  # noqa: E402
-from adadex_drake.rl.train import latest_checkpoint, train  # noqa: E402
+from adadex_drake.rl.config import EnvConfig, load_rl_config
+from adadex_drake.rl.env import GraspEnv
+from adadex_drake.rl.expert import ExpertConfig, ScriptedGraspExpert
+from adadex_drake.rl.observation import obs_dim, obs_slices
+from adadex_drake.rl.train import latest_checkpoint, train
 
 torch.set_num_threads(1)
 

@@ -8,15 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("gymnasium")
-pytest.importorskip("stable_baselines3")
-
-from adadex_drake.data.dataset import GraspAttemptDataset, set_default_source  # noqa: E402
-from adadex_drake.data.schema import FIELDS, SOURCES  # noqa: E402
-from adadex_drake.data.store import AttemptStore  # noqa: E402
-from adadex_drake.eval.methods import MethodContext, MethodError, check_method  # noqa: E402
-from adadex_drake.rl.config import RLConfig, load_rl_config  # noqa: E402
-from adadex_drake.rl.train import latest_checkpoint, train  # noqa: E402
+from adadex_drake.data.dataset import GraspAttemptDataset, set_default_source
+from adadex_drake.data.schema import FIELDS, SOURCES
+from adadex_drake.data.store import AttemptStore
+from adadex_drake.eval.methods import MethodContext, MethodError, check_method
+from adadex_drake.rl.config import RLConfig, load_rl_config
+from adadex_drake.rl.train import latest_checkpoint, train
 
 torch.set_num_threads(1)
 
@@ -52,11 +49,13 @@ def test_ppo_updates_write_checkpoints_logs_curve_and_summary(run):
     assert len(rows) == 2 and rows[-1]["time/total_timesteps"] == "64"
     assert float(rows[-1]["train/n_updates"]) >= 2  # PPO's gradient epochs ran
     assert summary["final_eval"]["episodes"] == 2 and 0.0 <= summary["final_eval"]["success_rate"] <= 1.0
-    assert summary["versions"]["stable_baselines3"] and summary["seed"] == 1
+    assert summary["versions"]["stable-baselines3"] and summary["seed"] == 1
 
 
 def test_training_resumes_and_keeps_counting_steps(run, tmp_path):
-    out, _ = run
+    import shutil
+    out = tmp_path / "run"  # a copy: the module's 64-step run stays as it was for the rollout tests
+    shutil.copytree(run[0], out)
     again = train(_tiny(), out=out, steps=64, envs=1, seed=1, log=lambda *a: None)
     assert again["steps"] == 64  # a finished run is a no-op
     more = train(_tiny(), out=out, steps=96, envs=1, seed=1, log=lambda *a: None)
@@ -169,6 +168,7 @@ def test_stop_request_records_the_first_signal_and_raises_on_the_second():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+@pytest.mark.subprocess
 def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp_path):
     """The CLI end to end: SIGTERM once the first checkpoint is on disk -> a checkpoint, exit status 130.
 

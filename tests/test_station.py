@@ -75,7 +75,8 @@ def test_ik_pregrasp_is_collision_free_against_the_true_object():
                   for g in station.plant.GetCollisionGeometriesForBody(station.plant.get_body(b))}
     distances = [p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(0.1)
                  if (p.id_A in hand_geoms) != (p.id_B in hand_geoms)]
-    assert not distances or min(distances) > 0.0, min(distances)
+    assert distances, "no hand-object pair within 0.1 m: the pre-grasp is not next to the object"
+    assert min(distances) > 0.0, min(distances)
 
 
 def test_full_episode_on_a_box_succeeds():

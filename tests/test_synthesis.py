@@ -45,7 +45,10 @@ def test_result_layout(result):
     assert result.energy_history.shape == (SynthesisConfig().num_steps,)
     assert set(result.terms) == set(TERM_NAMES)
     assert all(v.shape == (NUM,) for v in result.terms.values())
-    assert np.all(result.penetration >= 0.0)
+    # The filter's verdict is its thresholds applied to the reported measures.
+    cfg = SynthesisConfig()
+    np.testing.assert_array_equal(result.valid, (result.contact_distance <= cfg.valid_contact_distance)
+                                  & (result.penetration <= cfg.valid_penetration) & (result.table_clearance >= 0.0))
     # Contacts: the thumb always, at least one finger.
     assert np.all(result.contact_pads[:, 4])
     assert np.all(result.contact_pads[:, :4].any(axis=1))
