@@ -81,3 +81,25 @@ def test_the_package_has_no_import_cycles():
 
 def test_the_cycle_finder_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_every_system_documents_its_ports_in_drakes_block_form():
+    """Each LeafSystem / Diagram class of the package has a `.. pydrake_system::` block naming itself."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    from pydrake.systems.framework import Diagram, LeafSystem
+
+    missing, count = [], 0
+    for info in pkgutil.walk_packages(adadex_drake.__path__, "adadex_drake."):
+        module = importlib.import_module(info.name)
+        for name, cls in vars(module).items():
+            if not (inspect.isclass(cls) and cls.__module__ == info.name and issubclass(cls, (LeafSystem, Diagram))):
+                continue
+            if name == "StationBase":  # the stations' common base, documented by the port contract
+                continue
+            count += 1
+            if f".. pydrake_system::\n\n    name: {name}\n" not in (inspect.getdoc(cls) or ""):
+                missing.append(name)
+    assert count > 30 and missing == []

@@ -83,6 +83,26 @@ def make_lcm(url: str = "") -> DrakeLcm:
 class HardwareGraspStation(StationBase):
     """The hardware station diagram plus handles (`lcm`, the subscribers, the safety filter).
 
+    .. pydrake_system::
+
+        name: HardwareGraspStation
+        input_ports:
+        - hand.desired_state
+        output_ports:
+        - hand.state_estimated
+        - hand.velocity_estimated
+        - tactile.force
+        - tactile.intensity
+        - tactile.in_contact
+        - tactile.contact_points_W
+        - tactile.patch
+        - object.point_cloud
+        - hand.point_cloud
+        - hardware.command
+        - hardware.fault
+        - hardware.fault_reason
+        - object.pose_ground_truth
+
     `plant` and `hand` are the kinematic-only model posed at the measured state (for MeshCat and the
     hand cloud); there is no object body and no simulated physics.
     """

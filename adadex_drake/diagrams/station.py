@@ -60,7 +60,34 @@ def object_collision_mode(scenario: Scenario, category: str) -> str:
 class GraspStation(StationBase):
     """The simulated station diagram plus handles for set-up code (the ports are the controllers' interface):
     the scene graph, the object's model and body, the command converter; and the simulation-only set-up
-    below (placing the object, re-centring the hand's root chart)."""
+    below (placing the object, re-centring the hand's root chart).
+
+    .. pydrake_system::
+
+        name: GraspStation
+        input_ports:
+        - hand.desired_state
+        - plant.applied_spatial_force
+        output_ports:
+        - hand.state_estimated
+        - hand.velocity_estimated
+        - tactile.force
+        - tactile.intensity
+        - tactile.in_contact
+        - tactile.contact_points_W
+        - tactile.patch
+        - object.point_cloud
+        - camera_front_left.rgb_image
+        - camera_front_left.depth_image
+        - camera_front_right.rgb_image
+        - camera_front_right.depth_image
+        - camera_overhead.rgb_image
+        - camera_overhead.depth_image
+        - hand.point_cloud
+        - plant.contact_results
+        - plant.body_poses
+        - plant.state
+    """
 
     def __init__(self):
         super().__init__()

@@ -239,6 +239,15 @@ class DenseTactileCorrector:
 class AnalyticGraspProposer(LeafSystem):
     """Grasp synthesis on the convex hull of the perceived object cloud (the "analytic" baseline).
 
+    .. pydrake_system::
+
+        name: AnalyticGraspProposer
+        input_ports:
+        - object.point_cloud
+        output_ports:
+        - target_grasp
+        - proposal.error
+
     Input ports:
       object.point_cloud: PointCloud (world frame).
     Output ports:

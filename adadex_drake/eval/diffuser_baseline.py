@@ -48,6 +48,17 @@ def _cloud_tensor(xyz_C: np.ndarray) -> torch.Tensor:
 class DiffuserGraspProposer(LeafSystem):
     """DexDiffuser's proposer: N diffusion samples for the perceived cloud, the evaluator's best.
 
+    .. pydrake_system::
+
+        name: DiffuserGraspProposer
+        input_ports:
+        - object.point_cloud
+        output_ports:
+        - target_grasp
+        - grasp_candidates
+        - grasp_scores
+        - proposal.error
+
     Input ports:
       object.point_cloud: PointCloud (world frame, xyz [+ rgb]; only xyz is read).
     Output ports:

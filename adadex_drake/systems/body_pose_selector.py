@@ -17,6 +17,17 @@ __all__ = ["BodyPoseSelector"]
 
 
 class BodyPoseSelector(LeafSystem):
+    """One body's pose [p_WB, q_WB] from the plant's body poses (see the module docstring).
+
+    .. pydrake_system::
+
+        name: BodyPoseSelector
+        input_ports:
+        - body_poses
+        output_ports:
+        - <output_name> (default body.pose)
+    """
+
     def __init__(self, body_index, output_name: str = "body.pose"):
         super().__init__()
         self._index = int(body_index)

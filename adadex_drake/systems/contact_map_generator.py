@@ -16,6 +16,15 @@ __all__ = ["ContactMapGenerator"]
 class ContactMapGenerator(LeafSystem):
     """Predicts which hand part should touch each point of the object cloud.
 
+    .. pydrake_system::
+
+        name: ContactMapGenerator
+        input_ports:
+        - object.point_cloud
+        output_ports:
+        - contact_map.labels
+        - contact_map.probabilities
+
     Input ports:
       object.point_cloud: PointCloud (world frame, xyz + rgb); N points, all finite.
     Output ports:

@@ -79,6 +79,21 @@ def as_corrector(corrector_or_model, *, seed: int = 0, correction_target: str = 
 class GraspAdapterSystem(VisuoTactileInputs):
     """Proposes a corrected grasp target from the observation of a failing grasp.
 
+    .. pydrake_system::
+
+        name: GraspAdapterSystem
+        input_ports:
+        - object.point_cloud
+        - tactile.in_contact
+        - tactile.intensity
+        - tactile.contact_points_W
+        - hand.point_cloud
+        - hand.state_estimated
+        - grasp.current_target
+        output_ports:
+        - adapter.new_target
+        - adapter.error
+
     Input ports: those of `VisuoTactileInputs` (object.point_cloud, tactile.in_contact, tactile.intensity,
       tactile.contact_points_W, hand.point_cloud, hand.state_estimated), world frame, and
       grasp.current_target: (29) the grasp being executed (the sequencer's target), world frame.

@@ -53,6 +53,17 @@ def as_judge(judge_or_model):
 class VisuoTactileInputs(LeafSystem):
     """Base class: declares the visuo-tactile input ports and builds the observation in frame C.
 
+    .. pydrake_system::
+
+        name: VisuoTactileInputs
+        input_ports:
+        - object.point_cloud
+        - tactile.in_contact
+        - tactile.intensity
+        - tactile.contact_points_W
+        - hand.point_cloud
+        - hand.state_estimated
+
     Input ports (world frame W):
       object.point_cloud: PointCloud xyz + rgb; its centroid is the origin of C.
       tactile.in_contact: (6) 0/1 per pad (FF MF RF LF TH palm).
@@ -123,6 +134,20 @@ class VisuoTactileInputs(LeafSystem):
 
 class GraspClassifierSystem(VisuoTactileInputs):
     """Predicts whether the current grasp will hold when lifted.
+
+    .. pydrake_system::
+
+        name: GraspClassifierSystem
+        input_ports:
+        - object.point_cloud
+        - tactile.in_contact
+        - tactile.intensity
+        - tactile.contact_points_W
+        - hand.point_cloud
+        - hand.state_estimated
+        output_ports:
+        - classifier.probability
+        - classifier.error
 
     Input ports: those of `VisuoTactileInputs` (object.point_cloud, tactile.in_contact, tactile.intensity,
       tactile.contact_points_W, hand.point_cloud, hand.state_estimated), world frame.

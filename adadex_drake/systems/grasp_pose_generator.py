@@ -27,6 +27,17 @@ __all__ = ["GraspPoseGeneratorSystem", "LearnedGraspProposer"]
 class GraspPoseGeneratorSystem(LeafSystem):
     """Proposes the initial grasp s0 from the object cloud and its predicted contact map.
 
+    .. pydrake_system::
+
+        name: GraspPoseGeneratorSystem
+        input_ports:
+        - object.point_cloud
+        - contact_map.labels
+        output_ports:
+        - target_grasp
+        - grasp_candidates
+        - proposal.error
+
     Input ports:
       object.point_cloud: PointCloud (world frame, xyz + rgb).
       contact_map.labels: AbstractValue numpy int (N,) pad ids per cloud point (`ContactMapGenerator`);
@@ -43,7 +54,7 @@ class GraspPoseGeneratorSystem(LeafSystem):
     decodes its prior mean). With ``num_candidates > 1`` (a CVAE only) K grasps are drawn by
     `GraspPoseGenerator.sample` from a torch generator seeded with ``seed`` for every new cloud, so the
     same cloud and seed give the same candidates. The candidates are a cache entry of the Context that
-depends on the two inputs only (`systems.cached_outcome`).
+    depends on the two inputs only (`systems.cached_outcome`).
     """
 
     def __init__(self, model: torch.nn.Module, *, num_candidates: int = 1, seed: int = 0,
@@ -137,6 +148,18 @@ depends on the two inputs only (`systems.cached_outcome`).
 
 class LearnedGraspProposer(Diagram):
     """The learned proposer: ContactMapGenerator -> GraspPoseGeneratorSystem [-> MapGraspDecoderSystem].
+
+    .. pydrake_system::
+
+        name: LearnedGraspProposer
+        input_ports:
+        - object.point_cloud
+        output_ports:
+        - target_grasp
+        - grasp_candidates
+        - contact_map.labels
+        - proposal.error
+        - proposal (with the decoder)
 
     Without `decoder` (the paper's regression): the pose generator's grasp is the target. With a
     `MapGraspConfig`: the pose generator's grasps are coarse guesses, and `MapGraspDecoderSystem` reads

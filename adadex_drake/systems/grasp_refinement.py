@@ -174,6 +174,26 @@ def _as_state(s) -> HandState:
 class GraspRefinement(VisuoTactileInputs):
     """Judges each pre-lift grasp and lifts or re-grasps, K times at most.
 
+    .. pydrake_system::
+
+        name: GraspRefinement
+        input_ports:
+        - object.point_cloud
+        - tactile.in_contact
+        - tactile.intensity
+        - tactile.contact_points_W
+        - hand.point_cloud
+        - hand.state_estimated
+        - sequencer.mode
+        - sequencer.status
+        output_ports:
+        - decision
+        - refinement.iteration
+        - refinement.probabilities
+        - refinement.corrections
+        - refinement.log
+        - refinement.errors
+
     Input ports:
       sequencer.mode: (1) the sequencer's Mode as a float.
       sequencer.status: AbstractValue SequencerStatus (its ``target``: the grasp being executed, world;

@@ -140,6 +140,19 @@ def _cloud_key(xyz_W: np.ndarray) -> int:
 class GraspSequencer(LeafSystem):
     """Executes a grasp in stages and reports the pre-lift moment.
 
+    .. pydrake_system::
+
+        name: GraspSequencer
+        input_ports:
+        - target_grasp
+        - hand.state_estimated
+        - object.point_cloud
+        - decision
+        output_ports:
+        - hand.desired_state
+        - sequencer.mode
+        - sequencer.status
+
     Input ports:
       target_grasp: s_g (29), world frame: the palm pose and the joints where the fingers meet the object.
       hand.state_estimated: s (29), the measured hand state.

@@ -31,6 +31,14 @@ def _chart_from_vector(v: np.ndarray) -> RigidTransform:
 class HandDesiredStateToPlant(LeafSystem):
     """Turns a commanded hand state into the plant's PD targets for the hand's actuators.
 
+    .. pydrake_system::
+
+        name: HandDesiredStateToPlant
+        input_ports:
+        - hand.desired_state
+        output_ports:
+        - plant_desired_state
+
     Input ports:
       hand.desired_state: s_d (29) = [p_WP, q_WP (wxyz), j], world frame, metres/radians.
     Output ports:
@@ -65,6 +73,17 @@ class HandDesiredStateToPlant(LeafSystem):
 
 class HandStateEstimator(LeafSystem):
     """Reads the simulated hand's state as a HandState (the hardware interface exports the same ports).
+
+    .. pydrake_system::
+
+        name: HandStateEstimator
+        input_ports:
+        - body_poses
+        - body_spatial_velocities
+        - hand_state
+        output_ports:
+        - hand.state_estimated
+        - hand.velocity_estimated
 
     Input ports:
       body_poses: the plant's body poses (AbstractValue list of RigidTransform, by BodyIndex).

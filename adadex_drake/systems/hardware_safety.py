@@ -92,7 +92,21 @@ def make_command_safe(desired: np.ndarray, previous: np.ndarray, dt: float, conf
 
 
 class HardwareSafetyFilter(LeafSystem):
-    """Clamps, rate-limits and guards the commands to the hand (see the module docstring for the rules)."""
+    """Clamps, rate-limits and guards the commands to the hand (see the module docstring for the rules).
+
+    .. pydrake_system::
+
+        name: HardwareSafetyFilter
+        input_ports:
+        - hand.desired_state
+        - hand.state_estimated
+        - hand.status.time
+        - estop
+        output_ports:
+        - hardware.command
+        - hardware.fault
+        - hardware.fault_reason
+    """
 
     def __init__(self, config: HardwareConfig, spec: HandSpec | None = None):
         super().__init__()

@@ -30,6 +30,17 @@ def homing_duration(start: HandState, goal: HandState, *, max_root_speed: float,
 
 
 class HomingTrajectory(LeafSystem):
+    """Moves the hand smoothly from its measured state to `goal` in `duration` s (see the module docstring).
+
+    .. pydrake_system::
+
+        name: HomingTrajectory
+        input_ports:
+        - hand.state_estimated
+        output_ports:
+        - hand.desired_state
+    """
+
     def __init__(self, goal: HandState, duration: float):
         super().__init__()
         if not duration > 0:

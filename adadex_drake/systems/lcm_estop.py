@@ -23,14 +23,33 @@ def estop_message(engaged: bool = True, utime: int = 0):
 
 
 class EStopEncoder(VectorToLcmSignal):
-    """estop (1) -> lcm_message."""
+    """estop (1) -> lcm_message.
+
+    .. pydrake_system::
+
+        name: EStopEncoder
+        input_ports:
+        - estop
+        output_ports:
+        - lcm_message
+    """
 
     def __init__(self):
         super().__init__(ESTOP_LAYOUT, "estop")
 
 
 class EStopDecoder(LcmSignalToVector):
-    """lcm_message -> estop (1), estop.time (s); NaN before the first message."""
+    """lcm_message -> estop (1), estop.time (s); NaN before the first message.
+
+    .. pydrake_system::
+
+        name: EStopDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - estop
+        - estop.time
+    """
 
     def __init__(self):
         super().__init__(ESTOP_LAYOUT, "estop")

@@ -20,14 +20,33 @@ OBJECT_POSE_LAYOUT = SignalLayout("object ground-truth pose", pose_coords("WO"),
 
 
 class ObjectPoseEncoder(VectorToLcmSignal):
-    """object.pose (7: p_WO m, q_WO wxyz) -> lcm_message."""
+    """object.pose (7: p_WO m, q_WO wxyz) -> lcm_message.
+
+    .. pydrake_system::
+
+        name: ObjectPoseEncoder
+        input_ports:
+        - object.pose
+        output_ports:
+        - lcm_message
+    """
 
     def __init__(self):
         super().__init__(OBJECT_POSE_LAYOUT, "object.pose")
 
 
 class ObjectPoseDecoder(LcmSignalToVector):
-    """lcm_message -> object.pose_ground_truth (7) and its time (s); NaN before the first message."""
+    """lcm_message -> object.pose_ground_truth (7) and its time (s); NaN before the first message.
+
+    .. pydrake_system::
+
+        name: ObjectPoseDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - object.pose_ground_truth
+        - object.pose_ground_truth.time
+    """
 
     def __init__(self):
         super().__init__(OBJECT_POSE_LAYOUT, "object.pose_ground_truth")

@@ -55,6 +55,14 @@ def check_hand_command(msg) -> None:
 class HandCommandEncoder(LeafSystem):
     """Joint targets -> lcmt_allegro_command.
 
+    .. pydrake_system::
+
+        name: HandCommandEncoder
+        input_ports:
+        - hand.joint_position_commanded
+        output_ports:
+        - lcm_message
+
     Input ports: hand.joint_position_commanded (22, rad).
     Output ports: lcm_message (utime = context time, microseconds).
     """
@@ -77,6 +85,15 @@ class HandCommandEncoder(LeafSystem):
 
 class HandCommandDecoder(LeafSystem):
     """lcmt_allegro_command -> joint targets.
+
+    .. pydrake_system::
+
+        name: HandCommandDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - hand.joint_position_commanded
+        - hand.joint_position_commanded.time
 
     Input ports: lcm_message.
     Output ports: hand.joint_position_commanded (22, rad; NaN before the first message),

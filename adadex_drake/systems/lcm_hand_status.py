@@ -63,6 +63,17 @@ def check_hand_status(msg) -> None:
 class HandStatusEncoder(LeafSystem):
     """The robot's joint readings -> lcmt_allegro_status.
 
+    .. pydrake_system::
+
+        name: HandStatusEncoder
+        input_ports:
+        - hand.joint_position_measured
+        - hand.joint_velocity_estimated
+        - hand.joint_position_commanded
+        - hand.joint_torque_commanded
+        output_ports:
+        - lcm_message
+
     Input ports (22 each): hand.joint_position_measured (rad), hand.joint_velocity_estimated (rad/s),
       hand.joint_position_commanded (rad), hand.joint_torque_commanded (N m; optional).
     Output ports: lcm_message (utime = context time, microseconds).
@@ -84,6 +95,18 @@ class HandStatusEncoder(LeafSystem):
 
 class HandStatusDecoder(LeafSystem):
     """lcmt_allegro_status -> the robot's joint readings.
+
+    .. pydrake_system::
+
+        name: HandStatusDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - hand.joint_position_measured
+        - hand.joint_velocity_estimated
+        - hand.joint_position_commanded
+        - hand.joint_torque_commanded
+        - hand.status.time
 
     Input ports: lcm_message.
     Output ports (22 each, NaN before the first message): hand.joint_position_measured,

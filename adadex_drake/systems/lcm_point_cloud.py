@@ -150,6 +150,14 @@ def decode_point_cloud(msg) -> tuple[np.ndarray, np.ndarray | None]:
 class PointCloudEncoder(LeafSystem):
     """A Drake PointCloud -> lcmt_point_cloud.
 
+    .. pydrake_system::
+
+        name: PointCloudEncoder
+        input_ports:
+        - point_cloud
+        output_ports:
+        - lcm_message
+
     Input ports: point_cloud (PointCloud with kXYZs, optionally kRGBs; points in `frame_name`).
     Output ports: lcm_message (utime = context time, microseconds).
     """
@@ -175,6 +183,14 @@ class PointCloudEncoder(LeafSystem):
 
 class LcmToPointCloud(LeafSystem):
     """lcmt_point_cloud -> a world-frame Drake PointCloud (the input of ObjectPointCloudExtractor).
+
+    .. pydrake_system::
+
+        name: LcmToPointCloud
+        input_ports:
+        - lcm_message
+        output_ports:
+        - point_cloud
 
     Input ports: lcm_message.
     Output ports: point_cloud (PointCloud kXYZs | kRGBs, world frame W, finite points only; grey if the

@@ -26,28 +26,66 @@ ROOT_STATUS_LAYOUT = SignalLayout(
 
 
 class RootPoseCommandEncoder(VectorToLcmSignal):
-    """root.pose_commanded (7: p_WP m, q_WP wxyz) -> lcm_message (lcmt_drake_signal)."""
+    """root.pose_commanded (7: p_WP m, q_WP wxyz) -> lcm_message (lcmt_drake_signal).
+
+    .. pydrake_system::
+
+        name: RootPoseCommandEncoder
+        input_ports:
+        - root.pose_commanded
+        output_ports:
+        - lcm_message
+    """
 
     def __init__(self):
         super().__init__(ROOT_COMMAND_LAYOUT, "root.pose_commanded")
 
 
 class RootPoseCommandDecoder(LcmSignalToVector):
-    """lcm_message -> root.pose_commanded (7) and root.pose_commanded.time (s); NaN before the first."""
+    """lcm_message -> root.pose_commanded (7) and root.pose_commanded.time (s); NaN before the first.
+
+    .. pydrake_system::
+
+        name: RootPoseCommandDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - root.pose_commanded
+        - root.pose_commanded.time
+    """
 
     def __init__(self):
         super().__init__(ROOT_COMMAND_LAYOUT, "root.pose_commanded")
 
 
 class RootStatusEncoder(VectorToLcmSignal):
-    """root.status (13: p_WP, q_WP, w_WP, v_WP) -> lcm_message (lcmt_drake_signal)."""
+    """root.status (13: p_WP, q_WP, w_WP, v_WP) -> lcm_message (lcmt_drake_signal).
+
+    .. pydrake_system::
+
+        name: RootStatusEncoder
+        input_ports:
+        - root.status
+        output_ports:
+        - lcm_message
+    """
 
     def __init__(self):
         super().__init__(ROOT_STATUS_LAYOUT, "root.status")
 
 
 class RootStatusDecoder(LcmSignalToVector):
-    """lcm_message -> root.status (13) and root.status.time (s); NaN before the first message."""
+    """lcm_message -> root.status (13) and root.status.time (s); NaN before the first message.
+
+    .. pydrake_system::
+
+        name: RootStatusDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - root.status
+        - root.status.time
+    """
 
     def __init__(self):
         super().__init__(ROOT_STATUS_LAYOUT, "root.status")

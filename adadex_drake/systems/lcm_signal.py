@@ -90,6 +90,14 @@ class SignalLayout:
 class VectorToLcmSignal(LeafSystem):
     """Encodes a vector as an `lcmt_drake_signal` with a fixed layout.
 
+    .. pydrake_system::
+
+        name: VectorToLcmSignal
+        input_ports:
+        - <input_name> (the constructor's)
+        output_ports:
+        - message
+
     Input ports:
       <input_name>: (layout.size) the values, in the layout's units.
     Output ports:
@@ -115,6 +123,14 @@ class VectorToLcmSignal(LeafSystem):
 
 class LcmSignalToVector(LeafSystem):
     """Decodes an `lcmt_drake_signal` of a fixed layout.
+
+    .. pydrake_system::
+
+        name: LcmSignalToVector
+        input_ports:
+        - message
+        output_ports:
+        - <output_name> (the constructor's)
 
     Input ports:
       lcm_message: lcmt_drake_signal (from a subscriber).

@@ -72,6 +72,18 @@ def check_tactile(msg) -> None:
 class TactileEncoder(LeafSystem):
     """The station's five tactile ports -> one lcmt_drake_signal (layout TACTILE_LAYOUT).
 
+    .. pydrake_system::
+
+        name: TactileEncoder
+        input_ports:
+        - tactile.force
+        - tactile.intensity
+        - tactile.in_contact
+        - tactile.contact_points_W
+        - tactile.patch
+        output_ports:
+        - lcm_message
+
     Input ports: tactile.force (6, N), tactile.intensity (6), tactile.in_contact (6, 0/1),
       tactile.contact_points_W (18, m, W), tactile.patch (12: m^2, Pa).
     Output ports: lcm_message (timestamp = context time, microseconds).
@@ -93,6 +105,19 @@ class TactileEncoder(LeafSystem):
 
 class TactileDecoder(LeafSystem):
     """One lcmt_drake_signal (layout TACTILE_LAYOUT) -> the station's five tactile ports.
+
+    .. pydrake_system::
+
+        name: TactileDecoder
+        input_ports:
+        - lcm_message
+        output_ports:
+        - tactile.force
+        - tactile.intensity
+        - tactile.in_contact
+        - tactile.contact_points_W
+        - tactile.patch
+        - tactile.time
 
     Input ports: lcm_message.
     Output ports: tactile.force (6), tactile.intensity (6), tactile.in_contact (6),

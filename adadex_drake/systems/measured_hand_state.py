@@ -25,6 +25,17 @@ __all__ = ["MeasuredHandKinematics", "MeasuredHandState"]
 class MeasuredHandState(LeafSystem):
     """Root status + joint status -> the hand state and velocity.
 
+    .. pydrake_system::
+
+        name: MeasuredHandState
+        input_ports:
+        - root.status
+        - hand.joint_position_measured
+        - hand.joint_velocity_estimated
+        output_ports:
+        - hand.state_estimated
+        - hand.velocity_estimated
+
     Input ports:
       root.status (13): p_WP (m), q_WP (wxyz), w_WP (rad/s), v_WP (m/s), world frame.
       hand.joint_position_measured (22, rad), hand.joint_velocity_estimated (22, rad/s).
@@ -72,6 +83,15 @@ class MeasuredHandState(LeafSystem):
 
 class MeasuredHandKinematics(LeafSystem):
     """Poses a kinematic-only hand plant at the measured state.
+
+    .. pydrake_system::
+
+        name: MeasuredHandKinematics
+        input_ports:
+        - hand.state_estimated
+        output_ports:
+        - body_poses
+        - geometry_pose
 
     Input ports:
       hand.state_estimated (29).

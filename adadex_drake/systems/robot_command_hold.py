@@ -24,6 +24,19 @@ __all__ = ["RobotCommandHold"]
 
 
 class RobotCommandHold(LeafSystem):
+    """Holds the last complete, finite command (see the module docstring).
+
+    .. pydrake_system::
+
+        name: RobotCommandHold
+        input_ports:
+        - root.pose_commanded
+        - hand.joint_position_commanded
+        - hand.state_estimated
+        output_ports:
+        - hand.desired_state
+    """
+
     def __init__(self, period: float):
         super().__init__()
         if not period > 0:
