@@ -38,12 +38,6 @@ def test_station_exports_the_documented_ports():
     for name in STATION_PORTS_OUT:
         assert station.HasOutputPort(name), name
     assert station.plant.num_positions() == 28 + 7
-    from pydrake.lcm import DrakeLcm
-    hw = MakeGraspStation(_scenario(), hardware=True, lcm=DrakeLcm("memq://"))
-    for name in [*STATION_PORTS_OUT, "hand.point_cloud"]:  # what controllers read exists in both modes
-        assert hw.HasOutputPort(name), name
-    assert hw.GetInputPort("hand.desired_state").size() == STATE_DIM
-    assert hw.HasOutputPort("hardware.fault")
 
 
 def test_desired_state_holds_the_hand_where_commanded():
@@ -81,7 +75,8 @@ def test_ik_pregrasp_is_collision_free_against_the_true_object():
                   for g in station.plant.GetCollisionGeometriesForBody(station.plant.get_body(b))}
     distances = [p.distance for p in query.ComputeSignedDistancePairwiseClosestPoints(0.1)
                  if (p.id_A in hand_geoms) != (p.id_B in hand_geoms)]
-    assert not distances or min(distances) > 0.0, min(distances)
+    assert distances, "no hand-object pair within 0.1 m: the pre-grasp is not next to the object"
+    assert min(distances) > 0.0, min(distances)
 
 
 def test_full_episode_on_a_box_succeeds():

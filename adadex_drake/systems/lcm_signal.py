@@ -75,7 +75,8 @@ class SignalLayout:
         if self.quaternion_at is not None:
             n = float(np.linalg.norm(msg.val[self.quaternion_at:self.quaternion_at + 4]))
             if abs(n - 1.0) > 1e-3:
-                raise MessageLayoutError(f"{self.name}: the quaternion {list(self.coords[self.quaternion_at:self.quaternion_at + 4])} "
+                names = list(self.coords[self.quaternion_at:self.quaternion_at + 4])
+                raise MessageLayoutError(f"{self.name}: the quaternion {names} "
                                          f"has norm {n:.4f}, not 1")
 
     def values(self, msg) -> np.ndarray:
@@ -88,6 +89,14 @@ class SignalLayout:
 
 class VectorToLcmSignal(LeafSystem):
     """Encodes a vector as an `lcmt_drake_signal` with a fixed layout.
+
+    .. pydrake_system::
+
+        name: VectorToLcmSignal
+        input_ports:
+        - <input_name> (the constructor's)
+        output_ports:
+        - message
 
     Input ports:
       <input_name>: (layout.size) the values, in the layout's units.
@@ -114,6 +123,14 @@ class VectorToLcmSignal(LeafSystem):
 
 class LcmSignalToVector(LeafSystem):
     """Decodes an `lcmt_drake_signal` of a fixed layout.
+
+    .. pydrake_system::
+
+        name: LcmSignalToVector
+        input_ports:
+        - message
+        output_ports:
+        - <output_name> (the constructor's)
 
     Input ports:
       lcm_message: lcmt_drake_signal (from a subscriber).
