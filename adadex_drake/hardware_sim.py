@@ -27,6 +27,8 @@ import argparse
 import sys
 import time
 
+from adadex_drake.errors import INPUT_ERRORS, AdadexError, report_error
+
 # Re-send period of the frozen scene's (cached) clouds before the first command, s.
 _FROZEN_CLOUD_PERIOD = 0.5
 
@@ -56,9 +58,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         scenario = scenario_from_cli(args)
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (AdadexError, *INPUT_ERRORS) as e:
+        return report_error(e)
     robot = StandInRobot(scenario, realtime_rate=args.realtime_rate)
     print(f"hardware_sim: {scenario.object}, contact {scenario.contact}, seed {scenario.seed}, "
           f"LCM {robot.lcm.get_lcm_url()}", flush=True)

@@ -23,6 +23,7 @@ bad input, 3 when the robot does not answer (--hardware).
 import argparse
 import sys
 
+from adadex_drake.errors import INPUT_ERRORS, AdadexError, RobotError, report_error
 from adadex_drake.hand.spec import shadow_hand_spec
 
 
@@ -67,9 +68,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         scenario = scenario_from_cli(args, default_object=DEFAULT_OBJECT)
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except (AdadexError, *INPUT_ERRORS) as e:
+        return report_error(e)
 
     meshcat = None
     if args.meshcat or args.record:
@@ -83,12 +83,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"object {scenario.object} (scale {scenario.object_scale}), contact {scenario.contact}, seed {scenario.seed}")
     from adadex_drake.diagrams.pipeline import MakeGraspPipeline
-    from adadex_drake.eval.hardware_episode import HardwareEpisodeError
-    from adadex_drake.eval.methods import MethodContext, MethodError, build_method
-    from adadex_drake.models.checkpoints import CheckpointError
-    from adadex_drake.objects import MeshImportError, MissingDependencyError
-    from adadex_drake.objects.registry import UnknownObjectError
-    from adadex_drake.systems.hardware_safety import HardwareStartupError
+    from adadex_drake.eval.methods import MethodContext, build_method
 
     try:
         parts = build_method(args.method, MethodContext(weights=args.weights, seed=args.seed), scenario)
@@ -112,13 +107,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"method {args.method}")
             result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test,
                                  pipeline=pipeline, max_sim_time=args.max_sim_time)
-    except (HardwareStartupError, HardwareEpisodeError) as e:
-        print(f"error: hardware: {e}", file=sys.stderr)
-        return 3
-    except (MeshImportError, UnknownObjectError, MissingDependencyError, FileNotFoundError, MethodError,
-            CheckpointError, NotImplementedError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except RobotError as e:
+        return report_error(e, "error: hardware")
+    except (AdadexError, *INPUT_ERRORS) as e:
+        return report_error(e)
     if "first_grasp" in result.extras:  # a proposer that ranks candidates: which one it chose
         fg = result.extras["first_grasp"]
         if fg["candidates"]:

@@ -38,6 +38,7 @@ import argparse
 import shlex
 import sys
 
+from adadex_drake.errors import AdadexError, exit_with
 from adadex_drake.training.ablations import ABLATIONS, MODELS, applies_to, get_ablation
 from adadex_drake.training.diffuser_tasks import DIFFUSER_MODELS, DiffuserTrainConfig
 from adadex_drake.training.errors import TrainingError
@@ -85,7 +86,6 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
     from adadex_drake.data.dataset import set_default_source
-    from adadex_drake.models.checkpoints import CheckpointError
     from adadex_drake.training.loop import train
     from adadex_drake.training.tasks import TrainConfig
 
@@ -117,8 +117,8 @@ def main(argv=None) -> int:
                                val_fraction=args.val_fraction, split_seed=args.split_seed,
                                bn_batches=args.bn_batches, source=args.source, command=command, **extra)
             train(cfg)
-    except (TrainingError, CheckpointError) as e:
-        raise SystemExit(f"python -m adadex_drake.train: error: {e}") from None
+    except AdadexError as e:  # TrainingError, CheckpointError, ...: bad input, exit status 2
+        exit_with(e, "python -m adadex_drake.train: error")
     except KeyboardInterrupt:
         print("interrupted; run the same command again to resume", file=sys.stderr)
         return 130

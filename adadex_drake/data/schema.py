@@ -18,6 +18,8 @@ perceived cloud's centroid, axes parallel to the world, z up), metres, radians, 
 
 import numpy as np
 
+from adadex_drake.errors import AdadexError
+
 SCHEMA_VERSION = 1
 
 NUM_OBJECT_POINTS = 1024  # N, the station's PointCloudConfig.num_points
@@ -58,7 +60,7 @@ SHARD_ATTRS = ("complete", "schema_version", "object", "category", "split", "con
                "shard_seed", "num_attempts", "num_unreachable", "reasons", "p_WC", "X_CO_rest")
 
 
-class SchemaError(ValueError):
+class SchemaError(AdadexError, ValueError):
     """A shard or store that does not match the schema (truncated, corrupt, or another version)."""
 
 

@@ -30,6 +30,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.diagrams.hardware_station import HardwareGraspStation, MakeHardwareStation
 from adadex_drake.diagrams.pipeline import GraspPipeline
+from adadex_drake.errors import RobotError
 from adadex_drake.eval.episode import (
     PARK_POSITION_W,
     EpisodeResult,
@@ -55,7 +56,7 @@ _HOME_JOINT_TOL = 0.02  # rad
 _MIN_TOUCH_PADS = 2
 
 
-class HardwareEpisodeError(RuntimeError):
+class HardwareEpisodeError(RobotError, RuntimeError):
     """The episode could not run on the robot (a fault during homing, no settling)."""
 
 

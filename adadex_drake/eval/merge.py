@@ -16,12 +16,13 @@ import json
 from pathlib import Path
 
 from adadex_drake.atomic_io import write_json_atomic, write_text_atomic
+from adadex_drake.errors import AdadexError
 from adadex_drake.eval.protocol import COMPARABLE, TrialLog, comparable_settings, still_skipped
 
 __all__ = ["MergeError", "merge_evaluations"]
 
 
-class MergeError(ValueError):
+class MergeError(AdadexError, ValueError):
     """The sources cannot be merged (missing files, other settings, conflicting trials)."""
 
 

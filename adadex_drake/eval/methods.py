@@ -59,6 +59,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from adadex_drake.errors import AdadexError
+
 # The model modules (torch, diffusers) are imported where a model is loaded, not here: a worker that only
 # runs the heuristic or analytic baselines starts faster.
 
@@ -66,7 +68,7 @@ __all__ = ["ABLATION_METHODS", "METHODS", "MethodContext", "MethodError", "Metho
            "build_method", "check_method", "get_method"]
 
 
-class MethodError(ValueError):
+class MethodError(AdadexError, ValueError):
     """A method cannot be built: unknown name, missing weights, or not implemented."""
 
 

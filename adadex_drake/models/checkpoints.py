@@ -24,6 +24,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from adadex_drake.atomic_io import atomic_path, json_safe
+from adadex_drake.errors import AdadexError
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models import adapter, classifier, contact_map, image_classifier, pose_generator  # noqa: F401
 from adadex_drake.models.common import MODEL_REGISTRY, GraspModel
@@ -34,7 +35,7 @@ __all__ = ["SCHEMA_VERSION", "CheckpointError", "checkpoint_paths", "load_checkp
 SCHEMA_VERSION = 1
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(AdadexError, RuntimeError):
     """A checkpoint is missing, corrupt or does not match what the caller expects."""
 
 

@@ -37,6 +37,8 @@ import fast_simplification
 import numpy as np
 import trimesh
 
+from adadex_drake.errors import AdadexError
+
 FORMAT_VERSION = 1
 """Bump whenever the files written for the same inputs change, to invalidate old cache folders."""
 
@@ -56,7 +58,7 @@ def body_name(object_name: str) -> str:
 _MAX_DECIMATION_VOLUME_CHANGE = 0.15
 
 
-class MissingDependencyError(ImportError):
+class MissingDependencyError(AdadexError, ImportError):
     """An optional package needed for the requested export is not installed."""
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from adadex_drake.errors import AdadexError
 from adadex_drake.objects.mesh_repair import MeshRepairError, repair_mesh
 from adadex_drake.objects.object_model import DEFAULT_FRICTION, DEFAULT_MAX_COLLISION_FACES, ObjectModel
 
@@ -38,7 +39,7 @@ USER_RGB = (0.62, 0.62, 0.66)
 _FLAT_RATIO = 1e-6
 
 
-class MeshImportError(ValueError):
+class MeshImportError(AdadexError, ValueError):
     """A mesh file cannot be turned into a simulatable object; the message says which file and why."""
 
     def __init__(self, path: str | Path, problem: str) -> None:

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from adadex_drake.errors import AdadexError
+
 __all__ = ["LOOSE_AREA_FRACTION", "MAX_ADDED_FRACTION", "MeshRepair", "MeshRepairError", "edge_defects", "repair_mesh"]
 
 ABS_TOLERANCE_M = 1e-3
@@ -40,7 +42,7 @@ LOOSE_AREA_FRACTION = 0.01  # loose pieces enclosing nothing (stray triangles) d
 _FIDELITY_SAMPLES = 4000
 
 
-class MeshRepairError(ValueError):
+class MeshRepairError(AdadexError, ValueError):
     """The mesh cannot be made a closed solid faithfully; the message says why."""
 
 

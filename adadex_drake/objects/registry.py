@@ -23,6 +23,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from adadex_drake.errors import AdadexError
 from adadex_drake.objects.drake_export import CollisionMode
 from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, load_user_mesh
 from adadex_drake.objects.object_model import ObjectModel
@@ -102,7 +103,7 @@ _ENTRIES: tuple[ObjectEntry, ...] = _build_entries()
 _BY_NAME: dict[str, ObjectEntry] = {e.name: e for e in _ENTRIES}
 
 
-class UnknownObjectError(KeyError):
+class UnknownObjectError(AdadexError, KeyError):
     """No registry object has the requested name; the message lists close names."""
 
     def __str__(self) -> str:  # KeyError would print the message in quotes

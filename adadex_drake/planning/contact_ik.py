@@ -17,6 +17,7 @@ from pydrake.math import RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.solvers import SnoptSolver
 
+from adadex_drake.errors import AdadexError
 from adadex_drake.hand.spec import HandSpec
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.hand_kinematics import PadKinematics
@@ -24,7 +25,7 @@ from adadex_drake.planning.hand_kinematics import PadKinematics
 __all__ = ["ContactIK", "ContactIKConfig", "ContactIKError"]
 
 
-class ContactIKError(RuntimeError):
+class ContactIKError(AdadexError, RuntimeError):
     """No hand configuration reaches the requested contacts within the tolerances."""
 
 

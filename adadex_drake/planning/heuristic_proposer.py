@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
+from adadex_drake.errors import AdadexError
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.contact_ik import ContactIK, ContactIKConfig, ContactIKError
@@ -40,7 +41,7 @@ class HeuristicConfig:
     min_opening: float = 0.025  # m, the shortest empty stretch along the grasp line that a thumb can go into
 
 
-class GraspProposalError(RuntimeError):
+class GraspProposalError(AdadexError, RuntimeError):
     pass
 
 

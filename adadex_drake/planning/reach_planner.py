@@ -28,6 +28,7 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.solvers import SnoptSolver, Solve
 from pydrake.systems.framework import DiagramBuilder
 
+from adadex_drake.errors import AdadexError
 from adadex_drake.hand.model import hand_collision_geometries
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import HandState
@@ -65,7 +66,7 @@ class ReachPlan:
     backoff: float  # m, the back-off actually used
 
 
-class PlanningError(RuntimeError):
+class PlanningError(AdadexError, RuntimeError):
     """No collision-free pre-grasp was found."""
 
 

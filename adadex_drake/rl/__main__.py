@@ -9,6 +9,8 @@ import argparse
 import shlex
 import sys
 
+from adadex_drake.errors import INPUT_ERRORS, AdadexError, exit_with
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m adadex_drake.rl", description=__doc__,
@@ -68,7 +70,9 @@ def _run(args, command: str, stop) -> int:
                              episodes_per_shard=args.episodes_per_shard, seed=args.seed,
                              deterministic=args.deterministic, target_perturbation=args.target_perturbation,
                              command=command)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
+    except (AdadexError, *INPUT_ERRORS) as e:
+        exit_with(e, "python -m adadex_drake.rl: error")
+    except RuntimeError as e:  # a run that failed (not bad input): exit status 1
         raise SystemExit(f"python -m adadex_drake.rl: error: {e}") from None
     except (TrainingInterrupted, KeyboardInterrupt):
         print("interrupted; run the same command again to resume", file=sys.stderr)

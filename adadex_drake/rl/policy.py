@@ -19,12 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
+from adadex_drake.errors import AdadexError
 from adadex_drake.rl.config import EnvConfig, RLConfig, load_rl_config
 
 _CACHE: dict[tuple, "LoadedPolicy"] = {}
 
 
-class PolicyNotFoundError(FileNotFoundError):
+class PolicyNotFoundError(AdadexError, FileNotFoundError):
     """No trained policy where one was expected."""
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from adadex_drake.errors import RobotError
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, quat_normalize
 from adadex_drake.hardware_config import HardwareConfig
@@ -51,7 +52,7 @@ __all__ = ["FaultCode", "HardwareSafetyFilter", "HardwareStartupError", "make_co
 _log = logging.getLogger(__name__)
 
 
-class HardwareStartupError(RuntimeError):
+class HardwareStartupError(RobotError, RuntimeError):
     """The robot did not answer at start-up (no status within the timeout)."""
 
 

@@ -18,12 +18,14 @@ from typing import Callable
 from pydrake.common.value import AbstractValue
 from pydrake.systems.lcm import SerializerInterface
 
+from adadex_drake.errors import AdadexError
+
 __all__ = ["CheckedSerializer", "MessageLayoutError"]
 
 _log = logging.getLogger(__name__)
 
 
-class MessageLayoutError(ValueError):
+class MessageLayoutError(AdadexError, ValueError):
     """A message whose fields do not match the documented layout of its channel."""
 
 

@@ -1,7 +1,9 @@
 """Typed errors of the training code; the CLI (`adadex_drake.train`) turns them into one-line messages."""
 
+from adadex_drake.errors import AdadexError
 
-class TrainingError(RuntimeError):
+
+class TrainingError(AdadexError, RuntimeError):
     """Base class: a training run cannot start or continue; the message says why and what to do."""
 
 
