@@ -15,12 +15,12 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
+from adadex_drake.config.scenario import CONTACT_MODELS, load_scenario
 from adadex_drake.data.collector import load_collect_config, plan_tasks, provenance, run_tasks
 from adadex_drake.data.pairs import METRICS, PAIR_KINDS, PAPER_PAIRING, PairingRule, write_pairs
 from adadex_drake.data.stats import format_stats, write_report
 from adadex_drake.data.store import AttemptStore, shard_name
 from adadex_drake.objects.registry import SPLITS, UnknownObjectError, get_object, list_objects
-from adadex_drake.scenario import CONTACT_MODELS, load_scenario
 
 
 def _objects(split: str, names: str | None) -> list[str]:

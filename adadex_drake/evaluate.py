@@ -29,7 +29,7 @@ from pathlib import Path
 
 
 def _parser() -> argparse.ArgumentParser:
-    from adadex_drake.scenario import CONTACT_MODELS
+    from adadex_drake.config.scenario import CONTACT_MODELS
     p = argparse.ArgumentParser(prog="python -m adadex_drake.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--split", default="seen", choices=["seen", "unseen_objects", "unseen_categories", "all"])
@@ -140,6 +140,7 @@ def _run(argv) -> int:
     from tqdm import tqdm
 
     from adadex_drake.atomic_io import write_json_atomic
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.eval.methods import MethodError, check_method
     from adadex_drake.eval.protocol import (
         EvalConfig,
@@ -156,7 +157,6 @@ def _run(argv) -> int:
     from adadex_drake.eval.report import write_report
     from adadex_drake.objects import MeshImportError
     from adadex_drake.objects.registry import UnknownObjectError
-    from adadex_drake.scenario import load_scenario
 
     def fail(msg: str) -> int:
         print(f"python -m adadex_drake.evaluate: error: {msg}", file=sys.stderr)

@@ -54,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from adadex_drake.scenario import scenario_from_cli
+    from adadex_drake.config.scenario import scenario_from_cli
 
     try:
         scenario = scenario_from_cli(args)

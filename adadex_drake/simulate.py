@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --lcm-url needs --hardware", file=sys.stderr)
         return 2
 
-    from adadex_drake.scenario import scenario_from_cli
+    from adadex_drake.config.scenario import scenario_from_cli
 
     try:
         scenario = scenario_from_cli(args, default_object=DEFAULT_OBJECT)

@@ -33,6 +33,7 @@ EXTRA_HEIGHTS = (0.25, 0.6)
 def run_scene(object_name: str, placement: int, seed: int, weights: str | None) -> dict:
     import torch
 
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.data.collector import shard_seed
     from adadex_drake.data.executor import AttemptExecutor, Unreachable
     from adadex_drake.hand.state import HandState
@@ -41,17 +42,12 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
     from adadex_drake.planning.hand_kinematics import PadKinematics
     from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
     from adadex_drake.planning.map_decoder import ContactMapDecoder, map_around_grasp
-    from adadex_drake.scenario import load_scenario
     from adadex_drake.systems.contact_map_generator import ContactMapGenerator
     from adadex_drake.systems.grasp_pose_generator import GraspPoseGeneratorSystem
 
     torch.set_num_threads(1)
     s_seed = shard_seed(seed, object_name, placement)
-    scenario = load_scenario(data="contact: point\n")
-    scenario.object = object_name
-    scenario.seed = s_seed
-    scenario.point_cloud.seed = s_seed % (2**31)
-    scenario.validate()
+    scenario = load_scenario(data="contact: point\n").for_trial(object_name, s_seed)
     rng = np.random.default_rng(s_seed)
     ex = AttemptExecutor(scenario)
     obs = ex.observe(rng)

@@ -25,7 +25,7 @@ import json, sys, tempfile, time, torch
 torch.set_num_threads(1)
 from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_shard
 from adadex_drake.data.store import AttemptStore
-from adadex_drake.scenario import load_scenario
+from adadex_drake.config.scenario import load_scenario
 obj, contact, seed = sys.argv[1], sys.argv[2], int(sys.argv[3])
 s = load_scenario(); s.contact = contact
 d = tempfile.mkdtemp()

@@ -23,10 +23,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import torch
 
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.data.executor import AttemptExecutor
     from adadex_drake.models.pretrained import load_models
     from adadex_drake.planning.map_grasp import MapGraspConfig
-    from adadex_drake.scenario import load_scenario
     from adadex_drake.systems.grasp_pose_generator import LearnedGraspProposer
     from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud
 

@@ -36,6 +36,7 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
               fit_config_yaml: str = "", decoder: str = "fit") -> dict:
     import torch
 
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.data.candidates import PerturbationConfig, perturb, states_to_world
     from adadex_drake.data.collector import collection_sequencer, shard_seed
     from adadex_drake.data.executor import AttemptExecutor, Unreachable
@@ -45,16 +46,12 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     from adadex_drake.planning.contact_ik import ContactIKError
     from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
     from adadex_drake.planning.map_decoder import ContactMapDecoder
-    from adadex_drake.scenario import load_scenario
 
     torch.set_num_threads(1)
     s_seed = shard_seed(seed, object_name, placement)
-    scenario = load_scenario(data="contact: point\n")
-    scenario.object = object_name
-    scenario.seed = s_seed
-    scenario.point_cloud.seed = s_seed % (2**31)
-    scenario.sequencer = collection_sequencer()
-    scenario.validate()
+    base = load_scenario(data="contact: point\n")
+    base.sequencer = collection_sequencer()
+    scenario = base.for_trial(object_name, s_seed)
     rng = np.random.default_rng(s_seed)
     ex = AttemptExecutor(scenario)
     obs = ex.observe(rng)

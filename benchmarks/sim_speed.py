@@ -18,7 +18,7 @@ import sys
 
 CHILD = r"""
 import json, resource, sys
-from adadex_drake.scenario import load_scenario
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.eval.episode import run_episode
 s = load_scenario()
 s.object, s.contact, s.seed = sys.argv[1], sys.argv[2], int(sys.argv[3])

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_tasks
 from adadex_drake.data.dataset import AdaptationPairDataset, GraspAttemptDataset, validation_objects
 from adadex_drake.data.executor import OUTCOME_CODES, AttemptExecutor
@@ -18,7 +19,6 @@ from adadex_drake.data.stats import compute_stats, write_report
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.state import HandState, quat_from_rotvec, state_distance
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
-from adadex_drake.scenario import load_scenario
 
 # Machinery tests use the heuristic grasp and its perturbations only (fast, no synthesis).
 SMALL = CollectConfig(attempts_per_shard=3, heuristic_per_shard=1, synthesis_per_shard=0)

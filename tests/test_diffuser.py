@@ -246,8 +246,8 @@ def test_diffuser_train_config_defaults_and_errors(tmp_path):
 
 
 def test_methods_build_with_the_shipped_weights_and_missing_weights_name_the_command(tmp_path):
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.eval.methods import MethodContext, MethodError, build_method, check_method
-    from adadex_drake.scenario import load_scenario
     from adadex_drake.systems.grasp_refinement import GraspRefinement
     scenario = load_scenario()
     ctx = MethodContext(seed=3, tau=0.6, max_iterations=2, diffuser_samples=4)

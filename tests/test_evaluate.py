@@ -72,7 +72,7 @@ def test_trial_seed_depends_on_object_and_index_not_on_the_method():
     # The scenarios two methods get for the same trial are identical: placement and camera noise seeds.
     from pydrake.common.yaml import yaml_dump_typed
 
-    from adadex_drake.scenario import load_scenario
+    from adadex_drake.config.scenario import load_scenario
     yaml = yaml_dump_typed(load_scenario())
     a, b = (next(t for t in trials if t.method == m and t.object == "mug_00" and t.index == 2)
             for m in ("heuristic", "adadexgrasp"))
@@ -211,7 +211,7 @@ def test_missing_weights_name_the_train_command(tmp_path):
 
 
 def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
-    from adadex_drake.scenario import load_scenario
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.systems.grasp_refinement import GraspRefinement
     weights = _tiny_weights(tmp_path / "run", ablations=("object_only",))
     ctx = MethodContext(weights=str(weights), seed=5, tau=0.6, max_iterations=3)

@@ -15,11 +15,11 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem, PySerializer
 
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.diagrams.pipeline import MakeGraspPipeline
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.hand.spec import NUM_JOINTS
 from adadex_drake.hand.state import STATE_DIM
-from adadex_drake.scenario import load_scenario
 from adadex_drake.systems.lcm_estop import ESTOP_LAYOUT, EStopDecoder, EStopEncoder
 from adadex_drake.systems.lcm_ground_truth import OBJECT_POSE_LAYOUT, ObjectPoseDecoder, ObjectPoseEncoder
 from adadex_drake.systems.lcm_hand_command import HandCommandDecoder, HandCommandEncoder, check_hand_command

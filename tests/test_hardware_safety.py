@@ -11,10 +11,10 @@ from drake import lcmt_allegro_command
 from pydrake.lcm import DrakeLcm
 from pydrake.systems.analysis import Simulator
 
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.diagrams.hardware_station import MakeHardwareStation
 from adadex_drake.hand.spec import NUM_JOINTS, shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.scenario import load_scenario
 from adadex_drake.systems.hardware_safety import FaultCode, HardwareStartupError
 from adadex_drake.systems.lcm_estop import estop_message
 from adadex_drake.systems.lcm_hand_status import hand_status_message

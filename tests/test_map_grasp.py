@@ -166,10 +166,10 @@ def test_meshcat_shows_the_chosen_grasps_contact_map_and_the_ranked_candidates()
     """The episode's first look draws the decoded proposer's map and one sphere per candidate (chosen first)."""
     from pydrake.geometry import Meshcat, MeshcatParams
 
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.diagrams.pipeline import MakeGraspPipeline
     from adadex_drake.eval.episode import _draw_candidates, _draw_predicted_contact_map
     from adadex_drake.eval.methods import MethodContext, build_method
-    from adadex_drake.scenario import load_scenario
     scenario = load_scenario(data="contact: point\n")
     scenario.validate()
     parts = build_method("no-adaptation", MethodContext(seed=0), scenario)

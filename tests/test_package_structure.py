@@ -103,3 +103,21 @@ def test_every_system_documents_its_ports_in_drakes_block_form():
             if f".. pydrake_system::\n\n    name: {name}\n" not in (inspect.getdoc(cls) or ""):
                 missing.append(name)
     assert count > 30 and missing == []
+
+
+def test_the_config_package_imports_nothing_heavy_and_for_trial_leaves_the_scenario_alone():
+    import subprocess
+    import sys
+
+    code = ("import sys, adadex_drake.config.scenario; "
+            "print(sorted(m for m in sys.modules if m.startswith('adadex_drake.') and not m.startswith("
+            "'adadex_drake.config')), 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[] False"  # no planner, system, solver wrapper or network behind a config
+
+    from adadex_drake.config.scenario import load_scenario
+    base = load_scenario(data="contact: point\nseed: 4\n")
+    trial = base.for_trial("mug_01", 2**31 + 7, scale=1.5)
+    assert (trial.object, trial.object_scale, trial.seed, trial.point_cloud.seed) == ("mug_01", 1.5, 2**31 + 7, 7)
+    assert (base.object, base.object_scale, base.seed, base.point_cloud.seed) == ("box_00", 1.0, 4, 0)
+    assert trial.sequencer is not base.sequencer and trial.plant.contact_model == "point"

@@ -16,8 +16,8 @@ from pydrake.multibody.plant import AddMultibodyPlantSceneGraph, CoulombFriction
 from pydrake.multibody.tree import SpatialInertia
 from pydrake.systems.framework import DiagramBuilder
 
+from adadex_drake.config.perception import PointCloudConfig, default_cameras, load_point_cloud_config
 from adadex_drake.diagrams.cameras import AddObjectCameras, CameraPoseLookAt
-from adadex_drake.perception_config import PointCloudConfig, default_cameras, load_point_cloud_config
 from adadex_drake.systems.object_point_cloud import ObjectPointCloudExtractor, extract_object_cloud
 from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
 

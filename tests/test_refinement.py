@@ -23,6 +23,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource, LogVectorOutput
 
+from adadex_drake.config.sequencer import SequencerConfig
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.models.adapter import GraspAdapter
@@ -35,7 +36,7 @@ from adadex_drake.systems.grasp_adapter_system import AdapterCorrector, GraspAda
 from adadex_drake.systems.grasp_classifier_system import GraspClassifierSystem
 from adadex_drake.systems.grasp_pose_generator import GraspPoseGeneratorSystem, LearnedGraspProposer
 from adadex_drake.systems.grasp_refinement import Corrector, GraspRefinement, Judge, RefinementConfig, prelift_entry
-from adadex_drake.systems.grasp_sequencer import Decision, GraspSequencer, Mode, SequencerConfig, SequencerStatus
+from adadex_drake.systems.grasp_sequencer import Decision, GraspSequencer, Mode, SequencerStatus
 from adadex_drake.systems.object_frame import (
     cloud_frame,
     contact_points_to_C,
@@ -708,9 +709,9 @@ def test_visuo_tactile_in_c_matches_the_system():
 
 
 def test_learned_proposer_plugs_into_the_pipeline():
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.diagrams.pipeline import MakeGraspPipeline
     from adadex_drake.eval.episode import PARK_POSITION_W
-    from adadex_drake.scenario import load_scenario
 
     proposer = LearnedGraspProposer(tiny_contact_map(), tiny_pose_generator())
     pipeline = MakeGraspPipeline(load_scenario(), proposer=proposer)

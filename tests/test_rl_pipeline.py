@@ -123,8 +123,8 @@ def test_train_source_filter_selects_rl_or_synthesis_records(rl_store, tmp_path)
 def test_ppo_method_runs_the_policy_in_the_evaluation_protocol(run, tmp_path):
     from pydrake.common.yaml import yaml_dump_typed
 
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.eval.protocol import Trial, TrialTask, run_trial, trial_seed
-    from adadex_drake.scenario import load_scenario
     out, _ = run
     with pytest.raises(MethodError, match=r"python -m adadex_drake\.rl train"):
         check_method("ppo", MethodContext(weights=str(tmp_path)))

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from pydrake.systems.framework import LeafSystem
 
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.diagrams.pipeline import MakeGraspPipeline
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W, run_episode
@@ -11,7 +12,6 @@ from adadex_drake.eval.success import off_table_reason
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
 from adadex_drake.planning.reach_planner import ReachPlanner
-from adadex_drake.scenario import load_scenario
 
 STATION_PORTS_OUT = ["hand.state_estimated", "hand.velocity_estimated", "tactile.force", "tactile.intensity",
                      "tactile.in_contact", "tactile.contact_points_W", "tactile.patch", "object.point_cloud"]

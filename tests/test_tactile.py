@@ -15,6 +15,7 @@ from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, Multibod
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from adadex_drake.config.tactile import TactileConfig, load_tactile_config
 from adadex_drake.hand.model import AddShadowHand, apply_hand_collision_filters
 from adadex_drake.hand.spec import NUM_PADS, Capsule
 from adadex_drake.hand.state import HandState
@@ -34,7 +35,6 @@ from adadex_drake.systems.tactile_sensor import (
     pad_geometry_map,
     read_tactile,
 )
-from adadex_drake.tactile_config import TactileConfig, load_tactile_config
 
 CONTACT_MODELS = ("hydroelastic_with_fallback", "point")
 FF, PALM = 1, 6

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from adadex_drake.config.scenario import Scenario
+from adadex_drake.config.sequencer import SequencerConfig
 from adadex_drake.data.candidates import PerturbationConfig, perturb, states_to_world
 from adadex_drake.data.executor import AttemptExecutor, AttemptRecord, Unreachable
 from adadex_drake.data.schema import FIELDS, NUM_HAND_POINTS, NUM_OBJECT_POINTS, SOURCES
@@ -39,8 +41,6 @@ from adadex_drake.process_pool import one_torch_thread as _worker_init
 from adadex_drake.process_pool import run_in_worker_processes
 from adadex_drake.provenance import git_revision, versions
 from adadex_drake.ray_tasks import run_on_ray
-from adadex_drake.scenario import Scenario
-from adadex_drake.systems.grasp_sequencer import SequencerConfig
 
 
 def collection_sequencer() -> SequencerConfig:
@@ -165,11 +165,8 @@ def run_shard(task: ShardTask) -> ShardSummary:
         return ShardSummary(name, 0, 0, 0, 0.0, skipped=True)
     scenario = yaml_load_typed(schema=Scenario, data=task.scenario_yaml)
     cfg = load_collect_config(data=task.config_yaml)
-    scenario.object = task.object_name
-    scenario.seed = task.shard_seed
-    scenario.point_cloud.seed = task.shard_seed % (2**31)
     scenario.sequencer = cfg.sequencer
-    scenario.validate()
+    scenario = scenario.for_trial(task.object_name, task.shard_seed)
     rng = np.random.default_rng(task.shard_seed)
     executor = AttemptExecutor(scenario)
     obs = executor.observe(rng)

@@ -26,13 +26,13 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 
+from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, off_table_reason, pose_change
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.reach_planner import PlanningError
-from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import GraspSequencer, Mode
 from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
 from adadex_drake.systems.tactile_mapper import map_tactile

@@ -30,7 +30,7 @@ from pydrake.systems.sensors import ApplyCameraConfig, CameraConfig, PixelType, 
 
 # Re-exported: the helper is pure pose math and lives with default_cameras() in
 # the (leaf) config module so that config loading needs no diagram code.
-from adadex_drake.perception_config import CameraPoseLookAt, PointCloudConfig
+from adadex_drake.config.perception import CameraPoseLookAt, PointCloudConfig
 from adadex_drake.systems.object_point_cloud import ObjectPointCloudExtractor
 
 __all__ = ["AddObjectCameras", "CameraPoseLookAt"]

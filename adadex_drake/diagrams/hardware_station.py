@@ -3,7 +3,7 @@
 The sibling of `diagrams.station.MakeGraspStation` (as Drake's ManipulationStationHardwareInterface is of
 ManipulationStation): controllers see the same `<instance>.<signal>` ports (`diagrams.station_interface`)
 whether they drive the simulation or a robot. Channels, rates and limits come from `scenario.hardware`
-(`adadex_drake.hardware_config`); the
+(`adadex_drake.config.hardware`); the
 message layouts are in `docs/hardware.md` and the codec modules `adadex_drake/systems/lcm_*.py`.
 
     hand.desired_state ─► HardwareSafetyFilter ─► split ─► RootPoseCommandEncoder ─► publish root command
@@ -56,10 +56,10 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.lcm import LcmInterfaceSystem, LcmPublisherSystem, LcmSubscriberSystem, PySerializer
 from pydrake.systems.primitives import Demultiplexer
 
+from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
 from adadex_drake.hand.spec import NUM_JOINTS, shadow_hand_spec
 from adadex_drake.planning.hand_kinematics import add_kinematic_hand
-from adadex_drake.scenario import Scenario
 from adadex_drake.systems.hand_point_cloud import HandPointCloud
 from adadex_drake.systems.hardware_safety import FaultCode, HardwareSafetyFilter, HardwareStartupError
 from adadex_drake.systems.lcm_estop import ESTOP_LAYOUT, EStopDecoder

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pydrake.geometry import Meshcat
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
+from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.station import GraspStation, MakeGraspStation
-from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import GraspSequencer
 from adadex_drake.systems.heuristic_proposer_system import HeuristicGraspProposerSystem
 

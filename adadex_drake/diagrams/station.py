@@ -33,14 +33,14 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction
 from pydrake.systems.framework import DiagramBuilder
 
+from adadex_drake.config.perception import default_cameras
+from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
 from adadex_drake.hand.model import AddShadowHand, apply_hand_collision_filters
 from adadex_drake.objects.drake_export import body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
-from adadex_drake.perception_config import default_cameras
-from adadex_drake.scenario import Scenario
 from adadex_drake.systems.hand_point_cloud import HandPointCloud
 from adadex_drake.systems.hand_state_io import HandDesiredStateToPlant, HandStateEstimator
 from adadex_drake.systems.tactile_sensor import TactileSensor
@@ -135,7 +135,7 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     """Builds the simulated grasp station for `scenario` (for a real hand: `MakeHardwareStation`).
 
     Args:
-      scenario: a validated Scenario (see `adadex_drake.scenario.load_scenario`).
+      scenario: a validated Scenario (see `adadex_drake.config.scenario.load_scenario`).
       meshcat: if given, the station publishes its geometry and contact forces there.
     Returns:
       A GraspStation diagram with the ports listed in this module's docstring.

@@ -18,13 +18,13 @@ from pydrake.multibody.math import SpatialForce
 from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.systems.analysis import Simulator
 
+from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, off_table_reason, pose_change
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.sdf import PART_COLOURS
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import Mode
 from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
 from adadex_drake.systems.tactile_mapper import map_tactile

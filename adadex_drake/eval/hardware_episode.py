@@ -28,6 +28,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
+from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.hardware_station import HardwareGraspStation, MakeHardwareStation
 from adadex_drake.diagrams.pipeline import GraspPipeline
 from adadex_drake.errors import RobotError
@@ -42,7 +43,6 @@ from adadex_drake.eval.episode import (
 )
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, pose_change
 from adadex_drake.hand.state import HandState
-from adadex_drake.scenario import Scenario
 from adadex_drake.systems.grasp_sequencer import Mode
 from adadex_drake.systems.hardware_safety import FaultCode
 from adadex_drake.systems.homing_trajectory import HomingTrajectory, homing_duration

@@ -22,7 +22,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from adadex_drake.scenario import default_scenario_path
+from adadex_drake.config.scenario import default_scenario_path
 
 __all__ = ["LcmEpisode", "compare_with_in_process", "parse_simulate_output", "private_namespace_unavailable",
            "roundtrip_scenario_text", "run_two_process_episode"]
@@ -142,17 +142,15 @@ def compare_with_in_process(lcm: LcmEpisode, *, seed: int = 0, method: str = "he
     timeline_within_period (max error <= one command period plus the 0.005 s print rounding),
     in_process_timeline, lcm_timeline, in_process_rise, lcm_rise.
     """
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.diagrams.pipeline import MakeGraspPipeline
     from adadex_drake.eval.episode import run_episode
     from adadex_drake.eval.methods import MethodContext, build_method
-    from adadex_drake.scenario import load_scenario
 
     if scenario_text is None:
         scenario_text = roundtrip_scenario_text(contact=contact)
-    scenario = load_scenario(data=scenario_text)
-    scenario.seed = seed
-    scenario.point_cloud.seed = seed
-    scenario.validate()
+    base = load_scenario(data=scenario_text)
+    scenario = base.for_trial(base.object, seed)
     parts = build_method(method, MethodContext(weights=None, seed=seed), scenario)
     pipeline = MakeGraspPipeline(scenario, proposer=parts.proposer, refinement=parts.refinement)
     ref = run_episode(scenario, pipeline=pipeline, max_sim_time=max_sim_time, log=lambda *a: None)

@@ -166,14 +166,10 @@ class TrialTask:
 def _scenario_for(task: TrialTask):
     from pydrake.common.yaml import yaml_load_typed
 
-    from adadex_drake.scenario import Scenario
+    from adadex_drake.config.scenario import Scenario
     scenario = yaml_load_typed(schema=Scenario, data=task.scenario_yaml, defaults=Scenario())
     t = task.trial
-    scenario.object = t.object_spec
-    scenario.object_scale = t.scale
-    scenario.seed = t.seed
-    scenario.point_cloud.seed = t.seed % (2**31)
-    return scenario.validate()
+    return scenario.for_trial(t.object_spec, t.seed, scale=t.scale)
 
 
 def run_trial(task: TrialTask) -> dict:

@@ -28,31 +28,13 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.solvers import SnoptSolver, Solve
 from pydrake.systems.framework import DiagramBuilder
 
+from adadex_drake.config.sequencer import ReachConfig
 from adadex_drake.errors import AdadexError
 from adadex_drake.hand.model import hand_collision_geometries
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.hand_kinematics import PadKinematics, add_kinematic_hand
 from adadex_drake.planning.interpolation import interpolate
-
-
-@dataclass
-class ReachConfig:
-    """Pre-grasp planning parameters (metres)."""
-
-    backoff: float = 0.06  # nominal pre-grasp distance along the palm normal
-    max_backoff: float = 0.15  # the planner widens the back-off up to this if the nominal one is infeasible
-    clearance: float = 0.008  # minimum hand-to-object and hand-to-table distance at the pre-grasp
-    # Pre-shape: every finger pad drawn back this far along its normal from the grasp (PadKinematics).
-    open_distance: float = 0.03
-    approach_waypoints: int = 8
-    contact_zone: float = 0.02  # last part of the approach that may touch (fingers meet the surface)
-
-    def __post_init__(self):
-        if not 0 < self.backoff <= self.max_backoff:
-            raise ValueError(f"ReachConfig: need 0 < backoff ({self.backoff}) <= max_backoff ({self.max_backoff})")
-        if self.clearance < 0:
-            raise ValueError("ReachConfig: clearance must be >= 0")
 
 
 @dataclass

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from adadex_drake.config.loader import load_typed_config
 from adadex_drake.rl.behaviour_cloning import BehaviourCloningConfig
-from adadex_drake.yaml_config import load_typed_config
 
 
 @dataclass

@@ -40,6 +40,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 
+from adadex_drake.config.scenario import Scenario, load_scenario
 from adadex_drake.data.candidates import PerturbationConfig, perturb
 from adadex_drake.data.executor import OUTCOME_CODES
 from adadex_drake.diagrams.station import MakeGraspStation
@@ -53,7 +54,6 @@ from adadex_drake.planning.reach_planner import PlanningError, ReachPlanner
 from adadex_drake.rl.config import EnvConfig
 from adadex_drake.rl.observation import ACTION_DIM, OBS_CLIP, basis_points, build_observation, object_features, obs_dim
 from adadex_drake.rl.reward import RewardTerms, grasp_reward
-from adadex_drake.scenario import Scenario, load_scenario
 from adadex_drake.systems.point_cloud_utils import point_cloud_to_numpy
 
 # The command's orientation stays within this angle (rad) of the target's: far from the root chart's

@@ -4,12 +4,12 @@ import numpy as np
 import torch
 from pydrake.common.value import AbstractValue
 
+from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.systems.cached_outcome import declare_outcome_cache
 from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs
 from adadex_drake.systems.object_frame import content_digest, state_from_C, state_to_C
-from adadex_drake.tactile_config import TactileConfig
 
 __all__ = ["CORRECTION_TARGETS", "AdapterCorrector", "GraspAdapterSystem", "as_corrector"]
 

@@ -11,6 +11,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
 
+from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.systems.cached_outcome import declare_outcome_cache
@@ -20,7 +21,6 @@ from adadex_drake.systems.object_frame import (
     visuo_tactile_in_C,
 )
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
-from adadex_drake.tactile_config import TactileConfig
 
 __all__ = ["ClassifierJudge", "GraspClassifierSystem", "VisuoTactileInputs", "as_judge"]
 

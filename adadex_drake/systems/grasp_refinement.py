@@ -46,12 +46,12 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from pydrake.common.value import AbstractValue
 
+from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.systems.grasp_adapter_system import CORRECTION_TARGETS, as_corrector
 from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs, as_judge
 from adadex_drake.systems.grasp_sequencer import Decision, Mode, SequencerStatus
 from adadex_drake.systems.object_frame import state_from_C, state_to_C
-from adadex_drake.tactile_config import TactileConfig
 
 __all__ = ["Corrector", "GraspRefinement", "Judge", "RefinementConfig", "RefinementMemory", "prelift_entry"]
 

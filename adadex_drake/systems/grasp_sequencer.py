@@ -23,11 +23,12 @@ from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
 
+from adadex_drake.config.sequencer import SequencerConfig
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.planning.hand_kinematics import PadKinematics
 from adadex_drake.planning.interpolation import interpolate, smoothstep
-from adadex_drake.planning.reach_planner import PlanningError, ReachConfig, ReachPlanner
+from adadex_drake.planning.reach_planner import PlanningError, ReachPlanner
 
 
 class Mode(enum.IntEnum):
@@ -49,34 +50,6 @@ class Decision(enum.IntEnum):
     WAIT = 0
     LIFT = 1
     REGRASP = 2
-
-
-@dataclass
-class SequencerConfig:
-    """Stage timing (s), speeds (m/s) and grasp parameters (m, rad)."""
-
-    period: float = 0.01  # update and command rate: 100 Hz
-    reach_speed: float = 0.4  # palm speed towards the pre-grasp
-    min_reach_time: float = 0.4
-    approach_time: float = 0.6
-    close_time: float = 0.5
-    settle_time: float = 0.3
-    release_time: float = 0.3
-    lift_time: float = 1.0
-    hold_time: float = 1.0
-    lift_height: float = 0.2  # paper / UniDexGrasp goal: 0.2 m above the start
-    # The closing target pushes every finger pad this far along its outward normal, past the surface the
-    # grasp target touches, so the PD presses: ~2 cm is ~0.3 rad at the finger joints, i.e. ~1 Nm with
-    # kp 3-4 Nm/rad, ~10 N at a fingertip, bounded by the effort limits.
-    squeeze_depth: float = 0.02
-    reach: ReachConfig = field(default_factory=ReachConfig)
-
-    def __post_init__(self):
-        for name in ("period", "approach_time", "close_time", "lift_time", "hold_time"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"SequencerConfig.{name} must be > 0")
-        if self.lift_height < 0:
-            raise ValueError("SequencerConfig.lift_height must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -41,10 +41,10 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from adadex_drake.config.hardware import HardwareConfig
 from adadex_drake.errors import RobotError
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, quat_normalize
-from adadex_drake.hardware_config import HardwareConfig
 from adadex_drake.planning.interpolation import slerp
 
 __all__ = ["FaultCode", "HardwareSafetyFilter", "HardwareStartupError", "make_command_safe"]

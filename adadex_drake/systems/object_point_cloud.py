@@ -18,7 +18,7 @@ from pydrake.math import RigidTransform
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
 
-from adadex_drake.perception_config import PointCloudConfig
+from adadex_drake.config.perception import PointCloudConfig
 from adadex_drake.systems.point_cloud_utils import (
     XYZ_RGB_FIELDS,
     numpy_to_point_cloud,

@@ -27,9 +27,9 @@ from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
 
+from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS, point_cloud_to_numpy
-from adadex_drake.tactile_config import TactileConfig
 
 __all__ = ["P_VT_COLUMNS", "P_VT_DIM", "TactilePointCloudMapper", "map_tactile"]
 

@@ -42,9 +42,9 @@ from pydrake.common.value import AbstractValue
 from pydrake.multibody.plant import ContactResults, MultibodyPlant
 from pydrake.systems.framework import LeafSystem
 
+from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.model import HandModel
 from adadex_drake.hand.spec import NUM_PADS
-from adadex_drake.tactile_config import TactileConfig
 
 __all__ = [
     "TactileReading",

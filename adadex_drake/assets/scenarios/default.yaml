@@ -1,5 +1,5 @@
 # Default grasp-station scenario. Every field is optional; missing ones keep the defaults documented in
-# adadex_drake/scenario.py. Frames: world z up, origin at the table top's centre.
+# adadex_drake/config/scenario.py. Frames: world z up, origin at the table top's centre.
 object: box_00
 object_scale: 1.0
 contact: hydroelastic          # hydroelastic (compliant fingertips) | point
@@ -26,5 +26,5 @@ sequencer:
   lift_height: 0.2             # m
   hold_time: 1.0               # s
 # hardware: the LCM hardware interface (MakeHardwareStation(...), python -m adadex_drake.hardware_sim,
-# python -m adadex_drake.simulate --hardware); defaults in adadex_drake/hardware_config.py, every field
+# python -m adadex_drake.simulate --hardware); defaults in adadex_drake/config/hardware.py, every field
 # documented in hardware.yaml next to this file.

@@ -1,6 +1,6 @@
 # Grasp-station scenario for the LCM hardware mode (a real hand, or `python -m adadex_drake.hardware_sim`).
-# Every field is optional; missing ones keep the defaults documented in adadex_drake/scenario.py and
-# adadex_drake/hardware_config.py. Frames: world z up, origin at the table top's centre.
+# Every field is optional; missing ones keep the defaults documented in adadex_drake/config/scenario.py and
+# adadex_drake/config/hardware.py. Frames: world z up, origin at the table top's centre.
 # The scene fields below are the stand-in robot's scene (hardware_sim simulates it); the controller uses
 # only table (for the perception crop), point_cloud (segmentation), tactile, sequencer and hardware.
 object: box_00

@@ -54,7 +54,7 @@ class TactileConfig:
     def __post_init__(self) -> None:
         self.validate()
 
-    def validate(self) -> None:
+    def validate(self) -> "TactileConfig":
         """Checks every field; raises ValueError naming the bad one."""
         for name in ("contact_threshold", "saturation_force", "mapping_radius", "period"):
             value = getattr(self, name)
@@ -75,6 +75,7 @@ class TactileConfig:
                 f"TactileConfig.saturation_force ({self.saturation_force} N) must exceed contact_threshold "
                 f"({self.contact_threshold} N), or every active pad would read intensity 1"
             )
+        return self
 
 
 def load_tactile_config(*, data: str | None = None, filename: str | None = None,

@@ -22,7 +22,7 @@ from pydrake.common.schema import Transform
 
 __all__ = ["HardwareCameraConfig", "HardwareConfig", "DEFAULT_CAMERA_NAMES"]
 
-#: The simulated station's default cameras (`perception_config.default_cameras`), one channel each.
+#: The simulated station's default cameras (`config.perception.default_cameras`), one channel each.
 DEFAULT_CAMERA_NAMES = ("front_left", "front_right", "overhead")
 
 

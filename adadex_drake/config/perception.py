@@ -132,7 +132,7 @@ class PointCloudConfig:
     def __post_init__(self) -> None:
         self.validate()
 
-    def validate(self) -> None:
+    def validate(self) -> "PointCloudConfig":
         """Checks every field; raises ValueError naming the bad one.
 
         Runs on construction. ``yaml_load_typed`` builds the default object and
@@ -192,8 +192,10 @@ class PointCloudConfig:
                 f"PointCloudConfig.cluster_selection must be one of {CLUSTER_SELECTIONS}, "
                 f"got {self.cluster_selection!r}"
             )
+        return self
 
     @property
+
     def crop_center_W(self) -> np.ndarray:
         """Centre of the crop box in the world frame, shape (3,), metres."""
         return 0.5 * (np.asarray(self.crop_min) + np.asarray(self.crop_max))

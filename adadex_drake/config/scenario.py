@@ -7,6 +7,7 @@ fields after construction (it skips `__post_init__`), so `load_scenario` validat
 Frames: the world W has z up and its origin on the table top's centre (so `table.top_z` is normally 0).
 """
 
+import copy
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -14,11 +15,11 @@ from pathlib import Path
 from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.sensors import CameraConfig
 
-from adadex_drake.hardware_config import HardwareConfig
-from adadex_drake.perception_config import PointCloudConfig
-from adadex_drake.systems.grasp_sequencer import SequencerConfig
-from adadex_drake.tactile_config import TactileConfig
-from adadex_drake.yaml_config import load_typed_config
+from adadex_drake.config.hardware import HardwareConfig
+from adadex_drake.config.loader import load_typed_config
+from adadex_drake.config.perception import PointCloudConfig
+from adadex_drake.config.sequencer import SequencerConfig
+from adadex_drake.config.tactile import TactileConfig
 
 CONTACT_MODELS = {
     # Our names -> Drake's contact_model strings.
@@ -91,14 +92,21 @@ class Scenario:
         if self.plant.discrete_contact_approximation not in ("sap", "similar", "lagged"):
             raise ValueError("implicit PD needs a SAP-family solver: plant.discrete_contact_approximation must "
                              "be sap, similar or lagged")
-        self.plant.contact_model = CONTACT_MODELS[self.contact]
-        for name in ("point_cloud", "tactile"):
-            sub = getattr(self, name)
-            if hasattr(sub, "validate"):
-                sub.validate()
-        self.sequencer.__post_init__()
-        self.hardware.validate()
+        self.plant.contact_model = CONTACT_MODELS[self.contact]  # derived from `contact`: kept in step
+        for section in (self.point_cloud, self.tactile, self.sequencer, self.hardware):
+            section.validate()
         return self
+
+    def for_trial(self, object: str, seed: int, *, scale: float | None = None) -> "Scenario":
+        """A validated copy for one trial or shard: `object` (a registry name or a mesh path), its scale
+        (default this scenario's), the placement seed `seed` and the camera noise seed `seed % 2**31`.
+        This scenario is not changed."""
+        trial = copy.deepcopy(self)
+        trial.object = object
+        trial.object_scale = self.object_scale if scale is None else float(scale)
+        trial.seed = int(seed)
+        trial.point_cloud.seed = int(seed) % (2**31)
+        return trial.validate()
 
 
 
@@ -117,10 +125,7 @@ def scenario_from_cli(args, *, default_object: str | None = None) -> Scenario:
     ``--seed``, ``--contact``, optionally ``--lcm-url``): the file's, overridden by the options, validated.
     Raises ValueError, FileNotFoundError or KeyError on bad input (the commands print it and exit 2)."""
     scenario = load_scenario(filename=args.scenario)
-    scenario.object = args.object or scenario.object or default_object
-    scenario.object_scale = args.scale
-    scenario.seed = args.seed
-    scenario.point_cloud.seed = args.seed
+    scenario = scenario.for_trial(args.object or scenario.object or default_object, args.seed, scale=args.scale)
     if args.contact:
         scenario.contact = args.contact
     if getattr(args, "lcm_url", None) is not None:

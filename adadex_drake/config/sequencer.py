@@ -1,0 +1,65 @@
+"""Settings of the grasp sequencer and its reach planner (`systems.grasp_sequencer`, `planning.reach_planner`).
+
+Plain dataclasses (loaded with `yaml_load_typed` as the scenario's `sequencer:` section); importing this
+module imports no planner or solver.
+"""
+
+from dataclasses import dataclass, field
+
+__all__ = ["ReachConfig", "SequencerConfig"]
+
+
+@dataclass
+class ReachConfig:
+    """Pre-grasp planning parameters (metres)."""
+
+    backoff: float = 0.06  # nominal pre-grasp distance along the palm normal
+    max_backoff: float = 0.15  # the planner widens the back-off up to this if the nominal one is infeasible
+    clearance: float = 0.008  # minimum hand-to-object and hand-to-table distance at the pre-grasp
+    # Pre-shape: every finger pad drawn back this far along its normal from the grasp (PadKinematics).
+    open_distance: float = 0.03
+    approach_waypoints: int = 8
+    contact_zone: float = 0.02  # last part of the approach that may touch (fingers meet the surface)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> "ReachConfig":
+        if not 0 < self.backoff <= self.max_backoff:
+            raise ValueError(f"ReachConfig: need 0 < backoff ({self.backoff}) <= max_backoff ({self.max_backoff})")
+        if self.clearance < 0:
+            raise ValueError("ReachConfig: clearance must be >= 0")
+        return self
+
+
+@dataclass
+class SequencerConfig:
+    """Stage timing (s), speeds (m/s) and grasp parameters (m, rad)."""
+
+    period: float = 0.01  # update and command rate: 100 Hz
+    reach_speed: float = 0.4  # palm speed towards the pre-grasp
+    min_reach_time: float = 0.4
+    approach_time: float = 0.6
+    close_time: float = 0.5
+    settle_time: float = 0.3
+    release_time: float = 0.3
+    lift_time: float = 1.0
+    hold_time: float = 1.0
+    lift_height: float = 0.2  # paper / UniDexGrasp goal: 0.2 m above the start
+    # The closing target pushes every finger pad this far along its outward normal, past the surface the
+    # grasp target touches, so the PD presses: ~2 cm is ~0.3 rad at the finger joints, i.e. ~1 Nm with
+    # kp 3-4 Nm/rad, ~10 N at a fingertip, bounded by the effort limits.
+    squeeze_depth: float = 0.02
+    reach: ReachConfig = field(default_factory=ReachConfig)
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> "SequencerConfig":
+        for name in ("period", "approach_time", "close_time", "lift_time", "hold_time"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"SequencerConfig.{name} must be > 0")
+        if self.lift_height < 0:
+            raise ValueError("SequencerConfig.lift_height must be >= 0")
+        self.reach.validate()
+        return self
