@@ -8,7 +8,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import DiagramBuilder
 
-from adadex_drake.hand.model import ROOT_JOINT_NAMES, AddShadowHand, apply_hand_collision_filters
+from adadex_drake.hand.model import ROOT_JOINT_NAMES, AddShadowHand, ApplyHandCollisionFilters
 from adadex_drake.hand.sdf import generate_hand_sdf, shipped_sdf_path
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState, quat_geodesic_angle, state_distance
@@ -23,7 +23,7 @@ def hand_world():
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.005), builder)
     hand = AddShadowHand(plant)
-    apply_hand_collision_filters(hand, scene_graph)
+    ApplyHandCollisionFilters(hand, scene_graph)
     plant.Finalize()
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()

@@ -16,7 +16,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.config.tactile import TactileConfig, load_tactile_config
-from adadex_drake.hand.model import AddShadowHand, apply_hand_collision_filters
+from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters
 from adadex_drake.hand.spec import NUM_PADS, Capsule
 from adadex_drake.hand.state import HandState
 from adadex_drake.systems.hand_point_cloud import (
@@ -59,7 +59,7 @@ def _build(contact_model: str = "hydroelastic_with_fallback", box: tuple | None 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(_plant_config(contact_model), builder)
     hand = AddShadowHand(plant)
-    apply_hand_collision_filters(hand, scene_graph)
+    ApplyHandCollisionFilters(hand, scene_graph)
     if box is not None:
         center, size = box
         props = ProximityProperties()

@@ -59,7 +59,7 @@ from pydrake.systems.primitives import Demultiplexer
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
 from adadex_drake.hand.spec import NUM_JOINTS, shadow_hand_spec
-from adadex_drake.planning.hand_kinematics import add_kinematic_hand
+from adadex_drake.planning.hand_kinematics import AddKinematicHand
 from adadex_drake.systems.hand_point_cloud import HandPointCloud
 from adadex_drake.systems.hardware_safety import FaultCode, HardwareSafetyFilter, HardwareStartupError
 from adadex_drake.systems.lcm_estop import ESTOP_LAYOUT, EStopDecoder
@@ -247,7 +247,7 @@ def MakeHardwareStation(scenario: Scenario, meshcat: Meshcat | None = None, *, l
     plant = MultibodyPlant(0.0)
     plant.set_name("measured_hand_plant")
     plant.RegisterAsSourceForSceneGraph(scene_graph)
-    hand = add_kinematic_hand(plant, shadow_hand_spec())
+    hand = AddKinematicHand(plant, shadow_hand_spec())
     _add_table_visual(plant, scenario.table)
     plant.Finalize()
     kinematics = builder.AddNamedSystem("measured_hand_kinematics", MeasuredHandKinematics(hand))

@@ -37,7 +37,7 @@ from adadex_drake.config.perception import default_cameras
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
-from adadex_drake.hand.model import AddShadowHand, apply_hand_collision_filters
+from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters
 from adadex_drake.objects.drake_export import body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
@@ -150,7 +150,7 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     model = resolve_object(scenario.object, scale=scenario.object_scale)
     sdf = model.write_drake_model(cache_dir() / "objects", collision=object_collision_mode(scenario, model.category))
     Parser(plant, "object").AddModels(str(sdf))
-    apply_hand_collision_filters(hand, scene_graph)
+    ApplyHandCollisionFilters(hand, scene_graph)
     plant.Finalize()
 
     desired = builder.AddNamedSystem("hand_desired_to_plant", HandDesiredStateToPlant(hand))

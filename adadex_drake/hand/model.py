@@ -198,7 +198,7 @@ def AddShadowHand(plant: MultibodyPlant, *, spec: HandSpec | None = None, sdf_pa
       sdf_path: SDFormat file (default: the shipped `assets/hand/shadow_hand.sdf`).
       model_name: model instance name; ports and frames are scoped by it.
     Returns:
-      A HandModel; call `apply_hand_collision_filters` once the plant is registered with a SceneGraph.
+      A HandModel; call `ApplyHandCollisionFilters` once the plant is registered with a SceneGraph.
     """
     spec = spec or shadow_hand_spec()
     parser = Parser(plant, model_name)
@@ -219,7 +219,7 @@ def hand_collision_geometries(hand: HandModel) -> dict[str, list]:
         hand.plant.GetBodyByName(link.name, hand.instance))) for link in hand.spec.links}
 
 
-def apply_hand_collision_filters(hand: HandModel, scene_graph: SceneGraph) -> None:
+def ApplyHandCollisionFilters(hand: HandModel, scene_graph: SceneGraph) -> None:
     """Filters every collision inside the hand except `spec.collision_pairs`."""
     geoms = hand_collision_geometries(hand)
     everything = GeometrySet([g for ids in geoms.values() for g in ids])

@@ -194,7 +194,7 @@ def generate_hand_sdf(spec: HandSpec | None = None) -> str:
     # Collision filtering: Drake's collision filter groups exclude whole groups from each other; we put
     # every link with geometry in one group that ignores itself, and give the allowed pairs their own
     # groups that do not ignore each other. That is not expressible with groups alone, so the filter is
-    # applied programmatically by `adadex_drake.hand.model.apply_hand_collision_filters`; the SDF only
+    # applied programmatically by `adadex_drake.hand.model.ApplyHandCollisionFilters`; the SDF only
     # documents the allowed pairs.
     out.append("    <!-- allowed self-collision pairs: " + ", ".join(f"{a}/{b}" for a, b in spec.collision_pairs)
                + " -->")

@@ -27,7 +27,7 @@ def kinematic_hand_sdf(spec: HandSpec) -> str:
                   generate_hand_sdf(spec), flags=re.S)
 
 
-def add_kinematic_hand(plant, spec: HandSpec) -> HandModel:
+def AddKinematicHand(plant, spec: HandSpec) -> HandModel:
     """Adds the hand (shapes only, no contact properties) and its root chain to `plant`."""
     with tempfile.TemporaryDirectory(prefix="adadex_kin_") as tmp:
         sdf = Path(tmp) / "hand_kinematic.sdf"
@@ -42,7 +42,7 @@ class PadKinematics:
         self.spec = spec or shadow_hand_spec()
         builder = DiagramBuilder()
         plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
-        self.hand = add_kinematic_hand(plant, self.spec)
+        self.hand = AddKinematicHand(plant, self.spec)
         plant.Finalize()
         self.plant = plant
         self.context = plant.CreateDefaultContext()

@@ -33,7 +33,7 @@ from adadex_drake.errors import AdadexError
 from adadex_drake.hand.model import hand_collision_geometries
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import HandState
-from adadex_drake.planning.hand_kinematics import PadKinematics, add_kinematic_hand
+from adadex_drake.planning.hand_kinematics import AddKinematicHand, PadKinematics
 from adadex_drake.planning.interpolation import interpolate
 
 
@@ -73,7 +73,7 @@ class ReachPlanner:
         builder = DiagramBuilder()
         plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.0), builder)
         # Planning needs shapes and distances only: no hydroelastic meshes (they cost time to build).
-        self.hand = add_kinematic_hand(plant, self.spec)
+        self.hand = AddKinematicHand(plant, self.spec)
         world = plant.world_body()
         plant.RegisterCollisionGeometry(world, RigidTransform(), _hull_shape(pts), "object_hull",
                                         ProximityProperties())

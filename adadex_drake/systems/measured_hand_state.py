@@ -3,7 +3,7 @@
 :class:`MeasuredHandState` joins the root (arm) status and the joint status into the station's
 `hand.state_estimated` / `hand.velocity_estimated` (the same layout as the simulated
 `HandStateEstimator`). :class:`MeasuredHandKinematics` poses a kinematic-only copy of the hand (no
-contact properties, no dynamics: `planning.hand_kinematics.add_kinematic_hand`) at that state; its
+contact properties, no dynamics: `planning.hand_kinematics.AddKinematicHand`) at that state; its
 body poses feed `HandPointCloud` (the refinement's `hand.point_cloud`) and, as a FramePoseVector,
 a SceneGraph for MeshCat, so MeshCat shows the *measured* hand on hardware.
 """
