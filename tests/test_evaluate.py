@@ -221,7 +221,8 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     assert open_loop.proposer.decoder is not None  # the grasp read off the contact map
     assert open_loop.proposer.decoder.config.ranking == "hypotheses first"
     regressed = build_method("ablation-regressed-pose", ctx, scenario)
-    assert regressed.proposer.decoder is None and not regressed.proposer.HasOutputPort("proposal.error")
+    assert regressed.proposer.decoder is None and not regressed.proposer.HasOutputPort("proposal")
+    assert regressed.proposer.HasOutputPort("proposal.error")  # every proposer says why it has no grasp
     tuned = build_method("no-adaptation", dataclasses.replace(ctx, map_grasp="{ranking: map, hypotheses: false}"),
                          scenario)
     assert (tuned.proposer.decoder.config.ranking, tuned.proposer.decoder.config.hypotheses) == \
