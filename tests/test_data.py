@@ -208,6 +208,7 @@ def _write_cfg(tmp_path):
     return cfg
 
 
+@pytest.mark.slow
 @pytest.mark.subprocess
 def test_collect_resumes_after_a_kill_without_loss_or_duplicates(tmp_path):
     out = tmp_path / "kill.zarr"
@@ -264,6 +265,7 @@ def test_datasets_split_by_object(tmp_path):
     assert all(f.exists() for f in files)
 
 
+@pytest.mark.slow
 def test_ray_gives_the_same_records_as_the_process_pool(tmp_path):
     import ray  # a test dependency (pyproject [test])
 
@@ -327,6 +329,7 @@ def test_learned_candidates_can_be_the_grasp_decoded_from_the_map(tmp_path):
     assert np.linalg.norm(targets[True].p) < 0.3  # frame C: near the object
 
 
+@pytest.mark.slow
 def test_worker_pools_are_replaced_in_chunks_without_hanging(tmp_path, monkeypatch):
     """Workers are recycled by running the shards in chunks of workers x SHARDS_PER_WORKER, a fresh pool per
     chunk (with `max_tasks_per_child`, Python 3.11's pool hangs once every worker reached its limit,

@@ -87,6 +87,7 @@ stats_window: 10
 """
 
 
+@pytest.mark.slow
 def test_behaviour_cloning_warm_start_imitates_the_expert_and_resumes(tmp_path):
     out = tmp_path / "ppo_bc"
     summary = train(load_rl_config(data=BC), out=out, steps=32, envs=1, seed=2, log=lambda *a: None)

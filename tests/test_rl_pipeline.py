@@ -38,6 +38,7 @@ def run(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_ppo_updates_write_checkpoints_logs_curve_and_summary(run):
     out, summary = run
     assert summary["steps"] >= 64 and (out / "final_model.zip").is_file()
@@ -168,6 +169,7 @@ def test_stop_request_records_the_first_signal_and_raises_on_the_second():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+@pytest.mark.slow
 @pytest.mark.subprocess
 def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp_path):
     """The CLI end to end: SIGTERM once the first checkpoint is on disk -> a checkpoint, exit status 130.

@@ -152,6 +152,7 @@ def test_an_object_under_the_table_ends_the_episode_at_once_as_a_failure():
     assert off_table_reason([0.5, 0.0, -0.2], size, 0.0, 1.0) == "object fell off the table at 1.00 s"
 
 
+@pytest.mark.slow
 def test_push_test_pushes_the_held_object():
     from adadex_drake.eval.episode import SuccessCriteria
 

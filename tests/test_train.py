@@ -97,6 +97,7 @@ def _csv(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_train_all_writes_checkpoints_metrics_and_curves(run_all, store):
     for model in MODELS:
         d = run_all / model
@@ -135,6 +136,7 @@ def test_finished_run_is_a_noop(run_all, store, capsys):
     assert "nothing to do" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_resume_continues_and_matches_an_uninterrupted_run(store, tmp_path, capsys):
     args = ["cmap", "--data", str(store), "--batch-size", "8", "--model-config", "tiny"]
     a, b = tmp_path / "a", tmp_path / "b"
@@ -154,6 +156,7 @@ def test_resume_continues_and_matches_an_uninterrupted_run(store, tmp_path, caps
         main([*args, "--out", str(a), "--epochs", "3", "--lr", "0.01"])
 
 
+@pytest.mark.slow
 def test_ablations_land_in_their_own_folders(run_all, store):
     out = str(run_all)
     assert main(["all", "--data", str(store), "--out", out, "--ablation", "dense_tactile", *FAST]) == 0
