@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.data.collector import CollectConfig, plan_tasks, provenance, run_tasks
 from adadex_drake.data.dataset import AdaptationPairDataset, GraspAttemptDataset, validation_objects
 from adadex_drake.data.executor import OUTCOME_CODES, AttemptExecutor
@@ -18,7 +19,6 @@ from adadex_drake.data.stats import compute_stats, write_report
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.state import HandState, quat_from_rotvec, state_distance
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
-from adadex_drake.scenario import load_scenario
 
 # Machinery tests use the heuristic grasp and its perturbations only (fast, no synthesis).
 SMALL = CollectConfig(attempts_per_shard=3, heuristic_per_shard=1, synthesis_per_shard=0)
@@ -208,6 +208,7 @@ def _write_cfg(tmp_path):
     return cfg
 
 
+@pytest.mark.slow
 @pytest.mark.subprocess
 def test_collect_resumes_after_a_kill_without_loss_or_duplicates(tmp_path):
     out = tmp_path / "kill.zarr"
@@ -264,6 +265,7 @@ def test_datasets_split_by_object(tmp_path):
     assert all(f.exists() for f in files)
 
 
+@pytest.mark.slow
 def test_ray_gives_the_same_records_as_the_process_pool(tmp_path):
     import ray  # a test dependency (pyproject [test])
 
@@ -327,6 +329,7 @@ def test_learned_candidates_can_be_the_grasp_decoded_from_the_map(tmp_path):
     assert np.linalg.norm(targets[True].p) < 0.3  # frame C: near the object
 
 
+@pytest.mark.slow
 def test_worker_pools_are_replaced_in_chunks_without_hanging(tmp_path, monkeypatch):
     """Workers are recycled by running the shards in chunks of workers x SHARDS_PER_WORKER, a fresh pool per
     chunk (with `max_tasks_per_child`, Python 3.11's pool hangs once every worker reached its limit,

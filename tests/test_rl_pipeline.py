@@ -38,6 +38,7 @@ def run(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_ppo_updates_write_checkpoints_logs_curve_and_summary(run):
     out, summary = run
     assert summary["steps"] >= 64 and (out / "final_model.zip").is_file()
@@ -123,8 +124,8 @@ def test_train_source_filter_selects_rl_or_synthesis_records(rl_store, tmp_path)
 def test_ppo_method_runs_the_policy_in_the_evaluation_protocol(run, tmp_path):
     from pydrake.common.yaml import yaml_dump_typed
 
+    from adadex_drake.config.scenario import load_scenario
     from adadex_drake.eval.protocol import Trial, TrialTask, run_trial, trial_seed
-    from adadex_drake.scenario import load_scenario
     out, _ = run
     with pytest.raises(MethodError, match=r"python -m adadex_drake\.rl train"):
         check_method("ppo", MethodContext(weights=str(tmp_path)))
@@ -168,6 +169,7 @@ def test_stop_request_records_the_first_signal_and_raises_on_the_second():
     assert signal.getsignal(signal.SIGTERM) is before
 
 
+@pytest.mark.slow
 @pytest.mark.subprocess
 def test_sigterm_checkpoints_a_running_training_and_the_same_command_resumes(tmp_path):
     """The CLI end to end: SIGTERM once the first checkpoint is on disk -> a checkpoint, exit status 130.

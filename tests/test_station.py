@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from pydrake.systems.framework import LeafSystem
 
+from adadex_drake.config.scenario import load_scenario
 from adadex_drake.diagrams.pipeline import MakeGraspPipeline
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W, run_episode
@@ -11,7 +12,6 @@ from adadex_drake.eval.success import off_table_reason
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
 from adadex_drake.planning.reach_planner import ReachPlanner
-from adadex_drake.scenario import load_scenario
 
 STATION_PORTS_OUT = ["hand.state_estimated", "hand.velocity_estimated", "tactile.force", "tactile.intensity",
                      "tactile.in_contact", "tactile.contact_points_W", "tactile.patch", "object.point_cloud"]
@@ -152,6 +152,7 @@ def test_an_object_under_the_table_ends_the_episode_at_once_as_a_failure():
     assert off_table_reason([0.5, 0.0, -0.2], size, 0.0, 1.0) == "object fell off the table at 1.00 s"
 
 
+@pytest.mark.slow
 def test_push_test_pushes_the_held_object():
     from adadex_drake.eval.episode import SuccessCriteria
 
