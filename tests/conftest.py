@@ -2,8 +2,8 @@
 
 - slow: runs a full grasp episode, a training run or a data collection (seconds to a minute each).
 - subprocess: starts the package's CLIs in child processes (`python -m adadex_drake.*`).
-- netns: needs a private network namespace (`unshare -rn`); none in the suite today: the LCM round trip
-  over `udpm://` is `benchmarks/hardware_roundtrip.py`.
+- netns: needs a private network namespace with loopback only (`unshare -rn`); none in the suite today (the
+  two-process LCM round trip is a benchmark, `benchmarks/hardware_roundtrip.py`; tests use `memq://`).
 
 The whole suite (`python -m pytest -q tests`, the README's command) runs every test.
 """

@@ -30,7 +30,7 @@ from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.spec import NUM_PADS, HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM, HandState
-from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, content_digest, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
@@ -283,9 +283,7 @@ class AnalyticGraspProposer(LeafSystem):
         self._out = self.DeclareVectorOutputPort(
             "target_grasp", STATE_DIM, lambda c, out: out.SetFromVector(self._outcome.Eval(c).value),
             prerequisites_of_calc=ticket)
-        self._error_out = self.DeclareAbstractOutputPort(
-            "proposal.error", lambda: AbstractValue.Make(""),
-            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
+        self._error_out = declare_error_output_port(self, "proposal.error", self._outcome)
 
     def get_point_cloud_input_port(self):
         return self._cloud

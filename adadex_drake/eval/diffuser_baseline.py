@@ -29,7 +29,7 @@ from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.models.bps import tactile_features
 from adadex_drake.models.state_torch import apply_correction_torch
-from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
 
@@ -113,9 +113,7 @@ class DiffuserGraspProposer(LeafSystem):
             "grasp_scores", lambda: AbstractValue.Make(np.zeros(0)),
             lambda context, out: out.set_value(self._outcome.Eval(context).value[1].copy()),
             prerequisites_of_calc=ticket)
-        self._error_out = self.DeclareAbstractOutputPort(
-            "proposal.error", lambda: AbstractValue.Make(""),
-            lambda context, out: out.set_value(self._outcome.Eval(context).error), prerequisites_of_calc=ticket)
+        self._error_out = declare_error_output_port(self, "proposal.error", self._outcome)
 
     # ---- port getters -------------------------------------------------------------------------------
     def get_point_cloud_input_port(self):

@@ -10,10 +10,10 @@ worked). Output ports then read it with `prerequisites_of_calc={entry.ticket()}`
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from pydrake.common.value import Value
+from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import ValueProducer
 
-__all__ = ["Outcome", "declare_outcome_cache"]
+__all__ = ["Outcome", "declare_error_output_port", "declare_outcome_cache"]
 
 
 @dataclass(frozen=True)
@@ -43,3 +43,11 @@ def declare_outcome_cache(system, description: str, input_ports, calc: Callable,
     return system.DeclareCacheEntry(
         description, ValueProducer(allocate=Value[object](Outcome(failed(), "not computed")).Clone, calc=compute),
         tickets)
+
+
+def declare_error_output_port(system, name: str, outcome):
+    """Declares on `system` an abstract str output `name` that reads the cached `outcome`'s error ("" when
+    the computation worked); returns the port."""
+    return system.DeclareAbstractOutputPort(
+        name, lambda: AbstractValue.Make(""), lambda context, out: out.set_value(outcome.Eval(context).error),
+        prerequisites_of_calc={outcome.ticket()})

@@ -2,12 +2,11 @@
 
 import numpy as np
 import torch
-from pydrake.common.value import AbstractValue
 
 from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
-from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs
 from adadex_drake.systems.object_frame import content_digest, state_from_C, state_to_C
 
@@ -129,9 +128,7 @@ class GraspAdapterSystem(VisuoTactileInputs):
         self._new_out = self.DeclareVectorOutputPort(
             "adapter.new_target", STATE_DIM, lambda c, out: out.SetFromVector(self._outcome.Eval(c).value),
             prerequisites_of_calc=ticket)
-        self._error_out = self.DeclareAbstractOutputPort(
-            "adapter.error", lambda: AbstractValue.Make(""),
-            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
+        self._error_out = declare_error_output_port(self, "adapter.error", self._outcome)
 
     def get_current_target_input_port(self):
         return self._current

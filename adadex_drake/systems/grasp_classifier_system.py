@@ -14,7 +14,7 @@ from pydrake.systems.framework import LeafSystem
 from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.hand.state import STATE_DIM, HandState
-from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 from adadex_drake.systems.object_frame import (
     VisuoTactileObservation,
     object_cloud_arrays,
@@ -177,9 +177,7 @@ class GraspClassifierSystem(VisuoTactileInputs):
         self._prob_out = self.DeclareVectorOutputPort(
             "classifier.probability", 1, lambda c, out: out.SetAtIndex(0, self._outcome.Eval(c).value),
             prerequisites_of_calc=ticket)
-        self._error_out = self.DeclareAbstractOutputPort(
-            "classifier.error", lambda: AbstractValue.Make(""),
-            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
+        self._error_out = declare_error_output_port(self, "classifier.error", self._outcome)
 
     def get_probability_output_port(self):
         return self._prob_out

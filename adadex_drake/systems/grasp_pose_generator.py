@@ -15,7 +15,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 
 from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM
-from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 from adadex_drake.systems.contact_map_generator import ContactMapGenerator
 from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
 from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, object_cloud_arrays, state_from_C
@@ -89,9 +89,7 @@ class GraspPoseGeneratorSystem(LeafSystem):
         self._candidates_out = self.DeclareAbstractOutputPort(
             "grasp_candidates", lambda: AbstractValue.Make(np.zeros((0, STATE_DIM))),
             lambda c, out: out.set_value(self._outcome.Eval(c).value.copy()), prerequisites_of_calc=ticket)
-        self._error_out = self.DeclareAbstractOutputPort(
-            "proposal.error", lambda: AbstractValue.Make(""),
-            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
+        self._error_out = declare_error_output_port(self, "proposal.error", self._outcome)
 
     # ---- port getters -------------------------------------------------------------------------------
     def get_point_cloud_input_port(self):

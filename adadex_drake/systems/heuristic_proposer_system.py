@@ -7,7 +7,7 @@ from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.hand.state import STATE_DIM
 from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicConfig, HeuristicGraspProposer
-from adadex_drake.systems.cached_outcome import declare_outcome_cache
+from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 
 __all__ = ["HeuristicGraspProposerSystem"]
 
@@ -45,9 +45,7 @@ class HeuristicGraspProposerSystem(LeafSystem):
         self._out = self.DeclareVectorOutputPort(
             "target_grasp", STATE_DIM, lambda c, out: out.SetFromVector(self._outcome.Eval(c).value),
             prerequisites_of_calc=ticket)
-        self._error_out = self.DeclareAbstractOutputPort(
-            "proposal.error", lambda: AbstractValue.Make(""),
-            lambda c, out: out.set_value(self._outcome.Eval(c).error), prerequisites_of_calc=ticket)
+        self._error_out = declare_error_output_port(self, "proposal.error", self._outcome)
 
     def get_point_cloud_input_port(self):
         return self._cloud
