@@ -22,9 +22,13 @@ from adadex_drake.config.sequencer import SequencerConfig
 from adadex_drake.config.tactile import TactileConfig
 
 CONTACT_MODELS = {
-    # Our names -> Drake's contact_model strings.
+    # Our names -> Drake's contact_model strings. Both run Drake's hydroelastic_with_fallback: the object is
+    # compliant hydroelastic in both, so it rests on the rigid table on a contact patch (Drake's point contact
+    # reports one point per geometry pair, and a flat or thin object sinks into the table on one point).
+    # What differs is the hand: "point" strips its hydroelastic properties, so the hand touches through point
+    # contact (cheaper; the evaluation tables' default), "hydroelastic" keeps its compliant skin.
     "hydroelastic": "hydroelastic_with_fallback",
-    "point": "point",
+    "point": "hydroelastic_with_fallback",
 }
 
 
@@ -59,9 +63,12 @@ class Scenario:
     """A grasp station scenario.
 
     object: a registry name (see `python -m adadex_drake.simulate --list-objects`) or a mesh file path.
-    contact: "hydroelastic" (compliant fingertips, rigid objects; hydroelastic_with_fallback) or "point".
-    object_collision: "auto" (mesh under hydroelastic, convex decomposition under point contact for
-      non-convex objects), "mesh", "convex_hull" or "convex_decomposition".
+    contact: "hydroelastic" (the hand's compliant skin makes hydroelastic contact) or "point" (the hand
+      touches through point contact). In both the object is compliant hydroelastic and rests on the rigid
+      table through a contact patch (see CONTACT_MODELS).
+    object_collision: "auto" (the convex hull for a convex object, a convex decomposition otherwise; see
+      `diagrams.station.object_collision_mode`), "convex_hull" or "convex_decomposition"; "mesh" (a rigid
+      hydroelastic mesh; non-convex objects sink into the table on it) for comparison.
     """
 
     object: str = "box_00"

@@ -37,7 +37,7 @@ from adadex_drake.config.perception import default_cameras
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
-from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters
+from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact
 from adadex_drake.objects.drake_export import body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
@@ -45,16 +45,25 @@ from adadex_drake.systems.hand_point_cloud import HandPointCloud
 from adadex_drake.systems.hand_state_io import HandDesiredStateToPlant, HandStateEstimator
 from adadex_drake.systems.tactile_sensor import TactileSensor
 
-# Non-convex categories need a convex decomposition to keep their shape under point contact.
-_NONCONVEX_CATEGORIES = {"mug", "bowl", "torus", "lblock", "tool", "bottle"}
+# An object whose volume is at least this fraction of its convex hull's is convex enough for one hull (the
+# registry's boxes, cylinders and fruit are 1.0; bottles 0.94-0.96, L-blocks 0.65-0.90, mugs 0.25-0.33).
+CONVEX_VOLUME_FRACTION = 0.99
 
 
-def object_collision_mode(scenario: Scenario, category: str) -> str:
+def object_collision_mode(scenario: Scenario, model: ObjectModel) -> str:
+    """The object's collision geometry: the scenario's, or under "auto" one hull for a convex object and
+    CoACD's convex decomposition otherwise (compliant hydroelastic geometry must be convex)."""
     if scenario.object_collision != "auto":
         return scenario.object_collision
-    if scenario.contact == "point" and category in _NONCONVEX_CATEGORIES:
-        return "convex_decomposition"
-    return "mesh"
+    hull_volume = float(model.mesh.convex_hull.volume)
+    if model.volume >= CONVEX_VOLUME_FRACTION * hull_volume:
+        return "convex_hull"
+    return "convex_decomposition"
+
+
+def object_hydroelastic_mode(collision: str) -> str:
+    """Compliant convex pieces; a "mesh" collision shape can only be rigid."""
+    return "rigid" if collision == "mesh" else "compliant"
 
 
 class GraspStation(StationBase):
@@ -122,8 +131,8 @@ def _add_table(plant, table) -> None:
     size = np.asarray(table.size, dtype=float)
     X_WT = RigidTransform([0.0, 0.0, table.top_z - size[2] / 2])
     props = ProximityProperties()
-    # Rigid hydroelastic: the compliant fingertips make hydroelastic contact with it; object-table contact
-    # (rigid-rigid) falls back to point contact, which is cheap.
+    # Rigid hydroelastic: the compliant object (and under hydroelastic contact the hand's skin) makes
+    # hydroelastic contact with it.
     AddRigidHydroelasticProperties(0.01, props)
     AddContactMaterial(friction=CoulombFriction(table.friction, table.friction), properties=props)
     shape = Box(*size)
@@ -148,9 +157,13 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     _add_table(plant, scenario.table)
     hand = AddShadowHand(plant)
     model = resolve_object(scenario.object, scale=scenario.object_scale)
-    sdf = model.write_drake_model(cache_dir() / "objects", collision=object_collision_mode(scenario, model.category))
+    collision = object_collision_mode(scenario, model)
+    sdf = model.write_drake_model(cache_dir() / "objects", collision=collision,
+                                  hydroelastic=object_hydroelastic_mode(collision))
     Parser(plant, "object").AddModels(str(sdf))
     ApplyHandCollisionFilters(hand, scene_graph)
+    if scenario.contact == "point":
+        UseHandPointContact(hand, scene_graph)
     plant.Finalize()
 
     desired = builder.AddNamedSystem("hand_desired_to_plant", HandDesiredStateToPlant(hand))

@@ -17,7 +17,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.geometry import CollisionFilterDeclaration, GeometrySet, SceneGraph
+from pydrake.geometry import (
+    AddContactMaterial,
+    CollisionFilterDeclaration,
+    GeometrySet,
+    ProximityProperties,
+    RoleAssign,
+    SceneGraph,
+)
 from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
@@ -227,3 +234,26 @@ def ApplyHandCollisionFilters(hand: HandModel, scene_graph: SceneGraph) -> None:
     for a, b in hand.spec.collision_pairs:
         decl.AllowBetween(GeometrySet(geoms[a]), GeometrySet(geoms[b]))
     scene_graph.collision_filter_manager().Apply(decl)
+
+
+def UseHandPointContact(hand: HandModel, scene_graph: SceneGraph) -> None:
+    """Strips the hand's hydroelastic properties (call before the plant's context exists).
+
+    Every hand collision geometry keeps its friction, point-contact stiffness and Hunt-Crossley
+    dissipation, so under ``hydroelastic_with_fallback`` the hand touches everything through point contact
+    while compliant objects still rest on the rigid table through hydroelastic patches (the station's
+    ``contact: point``).
+    """
+    inspector = scene_graph.model_inspector()
+    source_id = hand.plant.get_source_id()
+    for ids in hand_collision_geometries(hand).values():
+        for geometry_id in ids:
+            old = inspector.GetProximityProperties(geometry_id)
+            props = ProximityProperties()
+            AddContactMaterial(
+                dissipation=old.GetProperty("material", "hunt_crossley_dissipation"),
+                point_stiffness=old.GetProperty("material", "point_contact_stiffness"),
+                friction=old.GetProperty("material", "coulomb_friction"),
+                properties=props,
+            )
+            scene_graph.AssignRole(source_id, geometry_id, props, RoleAssign.kReplace)

@@ -13,8 +13,13 @@ face bound, hydroelastic flag, decomposition settings, tool versions and `FORMAT
 that exists is complete (it is written under a temporary name and renamed into place) and is reused.
 
 Contact geometry notes (Drake 1.51):
-- A rigid hydroelastic mesh may be non-convex; it makes hydroelastic contact only with compliant
-  hydroelastic geometry (the hand's pads). Contact with other rigid geometry falls back to point contact.
+- ``hydroelastic="compliant"`` (what the station uses): every convex piece is compliant hydroelastic
+  geometry (`CompliantObjectProperties`), so the object rests on the rigid table through a contact patch.
+  Compliant geometry must be convex here: use "convex_hull" or "convex_decomposition".
+- ``hydroelastic="rigid"``: a rigid hydroelastic mesh may be non-convex; it makes hydroelastic contact only
+  with compliant geometry (the hand's pads). Against the rigid table it falls back to point contact, which
+  reports ONE contact point per geometry pair: a flat or thin object then sinks into the table (measured:
+  a tool 20-24 mm and turned over, a torus 11 mm in 1 s), and a convex piece rocks and sinks slowly.
 - Under point contact a non-convex ``<mesh>`` collision shape is replaced by its CONVEX HULL. A mug's
   cavity or a torus's hole then vanish: use ``collision="convex_decomposition"`` for point contact on
   non-convex objects.
@@ -39,10 +44,11 @@ import trimesh
 
 from adadex_drake.errors import AdadexError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 """Bump whenever the files written for the same inputs change, to invalidate old cache folders."""
 
 COLLISION_MODES: tuple[str, ...] = ("mesh", "convex_hull", "convex_decomposition")
+HYDROELASTIC_MODES: tuple[str, ...] = ("compliant", "rigid", "none")
 CollisionMode = Literal["mesh", "convex_hull", "convex_decomposition"]
 """How the written model's collision geometry represents the object (see `ObjectModel.write_drake_model`)."""
 
@@ -53,6 +59,10 @@ def body_name(object_name: str) -> str:
     Look the body up after parsing with ``plant.GetBodyByName(body_name(name), model_instance)``.
     """
     return f"{object_name}_body"
+
+# Convex pieces' vertices are snapped to this grid (m) before their hull is taken: CoACD leaves
+# micrometre-long edges whose degenerate triangles Drake's compliant convex meshing rejects.
+_HULL_GRID = 2e-4
 
 # A decimated mesh whose volume moved by more than this fraction no longer represents the object.
 _MAX_DECIMATION_VOLUME_CHANGE = 0.15
@@ -85,22 +95,60 @@ class ConvexDecompositionSettings:
 DEFAULT_DECOMPOSITION = ConvexDecompositionSettings()
 
 
+@dataclass(frozen=True)
+class CompliantObjectProperties:
+    """Hydroelastic properties of a compliant object (``hydroelastic="compliant"``).
+
+    modulus: hydroelastic modulus, Pa. Ten times the hand's skin (1e6 Pa), so a grasp's pads deform and
+      the object hardly does; a 0.3 kg object on the table then sinks < 0.1 mm.
+    hunt_crossley_dissipation: s/m. At 5 s/m a light thin-walled object (a bowl, a mug) kept hopping
+      1.7-2.9 mm on the table forever (a 5 ms SAP step against a stiff thin piece); at 50 s/m it comes to
+      rest (restitution ~0 above a few cm/s, like a plastic object dropped on wood).
+    resolution_hint: m; Drake meshes a compliant convex shape from its hull regardless, so this only
+      matters to Drake's checks.
+    """
+
+    modulus: float = 1.0e7
+    hunt_crossley_dissipation: float = 50.0
+    resolution_hint: float = 0.01
+
+
+DEFAULT_COMPLIANT = CompliantObjectProperties()
+
+
+def hydroelastic_mode(hydroelastic: bool | str) -> str:
+    """Normalises a ``hydroelastic`` argument: True -> "rigid", False -> "none", or a mode name."""
+    if hydroelastic is True:
+        return "rigid"
+    if hydroelastic is False:
+        return "none"
+    if hydroelastic not in HYDROELASTIC_MODES:
+        raise ValueError(f"hydroelastic must be one of {HYDROELASTIC_MODES} (or a bool), got {hydroelastic!r}")
+    return hydroelastic
+
+
 def write_drake_model(
     model,
     directory: str | Path,
     *,
     collision: CollisionMode = "mesh",
     max_collision_faces: int = 800,
-    hydroelastic: bool = True,
+    hydroelastic: bool | str = "rigid",
     decomposition: ConvexDecompositionSettings = DEFAULT_DECOMPOSITION,
+    compliant: CompliantObjectProperties = DEFAULT_COMPLIANT,
 ) -> Path:
     """Writes (or reuses) the Drake model files of ``model``; returns the ``.sdf`` path.
 
     See `ObjectModel.write_drake_model` for the meaning of the arguments and the module docstring for
-    the layout. ``decomposition`` tunes CoACD in ``"convex_decomposition"`` mode.
+    the layout. ``decomposition`` tunes CoACD in ``"convex_decomposition"`` mode; ``compliant`` gives the
+    properties of ``hydroelastic="compliant"`` geometry.
     """
     if collision not in COLLISION_MODES:
         raise ValueError(f"collision must be one of {COLLISION_MODES}, got {collision!r}")
+    hydroelastic = hydroelastic_mode(hydroelastic)
+    if hydroelastic == "compliant" and collision == "mesh":
+        raise ValueError("compliant hydroelastic geometry must be convex: use collision='convex_hull' or"
+                         " 'convex_decomposition' (or hydroelastic='rigid' for a non-convex mesh)")
     max_collision_faces = int(max_collision_faces)
     if max_collision_faces < 4:
         raise ValueError(f"max_collision_faces must be >= 4 (a tetrahedron), got {max_collision_faces}")
@@ -111,6 +159,7 @@ def write_drake_model(
         max_collision_faces=max_collision_faces,
         hydroelastic=hydroelastic,
         decomposition=decomposition,
+        compliant=compliant,
     )
     final_dir = directory / f"{model.name}-{collision}-{digest[:16]}"
     sdf_path = final_dir / f"{model.name}.sdf"
@@ -131,6 +180,7 @@ def write_drake_model(
         collision_files=collision_files,
         convex=collision != "mesh",
         hydroelastic=hydroelastic,
+        compliant=compliant,
     )
     _write_folder_atomically(final_dir, files)
     return sdf_path
@@ -141,8 +191,9 @@ def content_hash(
     *,
     collision: str,
     max_collision_faces: int,
-    hydroelastic: bool,
+    hydroelastic: bool | str,
     decomposition: ConvexDecompositionSettings = DEFAULT_DECOMPOSITION,
+    compliant: CompliantObjectProperties = DEFAULT_COMPLIANT,
 ) -> str:
     """Hex SHA-256 of everything the written files depend on (deterministic across runs)."""
     h = hashlib.sha256()
@@ -162,7 +213,10 @@ def content_hash(
     add("friction", np.float64(model.friction).astype("<f8").tobytes())
     add("collision", collision.encode())
     add("max_faces", str(max_collision_faces).encode())
-    add("hydroelastic", str(bool(hydroelastic)).encode())
+    hydroelastic = hydroelastic_mode(hydroelastic)
+    add("hydroelastic", hydroelastic.encode())
+    if hydroelastic == "compliant":
+        add("compliant", repr(sorted(asdict(compliant).items())).encode())
     add("fast_simplification", _version("fast_simplification").encode())
     if collision == "convex_decomposition":
         add("coacd", repr(sorted(asdict(decomposition).items())).encode())
@@ -214,7 +268,13 @@ def convex_hull(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
         # Hull of a decimated hull: fewer vertices, hence at most 2V - 4 faces.
         reduced, _ = decimate_watertight(hull, max_faces)
         hull = reduced.convex_hull
-    return hull
+    return snapped_hull(hull.vertices)
+
+
+def snapped_hull(vertices: np.ndarray, grid: float = _HULL_GRID) -> trimesh.Trimesh:
+    """Convex hull of ``vertices`` snapped to a ``grid`` (m): no edge shorter than the grid remains."""
+    snapped = np.unique(np.round(np.asarray(vertices, dtype=float) / grid) * grid, axis=0)
+    return trimesh.convex.convex_hull(snapped)
 
 
 def convex_decomposition(
@@ -246,7 +306,7 @@ def convex_decomposition(
     )
     pieces = []
     for vertices, faces in parts:
-        hull = trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=True).convex_hull
+        hull = snapped_hull(vertices)
         # Slivers with no volume add queries but no contact: drop them.
         if hull.volume > 1e-12:
             pieces.append(hull)
@@ -285,9 +345,11 @@ def sdf_text(
     visual_file: str,
     collision_files: list[str],
     convex: bool,
-    hydroelastic: bool,
+    hydroelastic: bool | str,
+    compliant: CompliantObjectProperties = DEFAULT_COMPLIANT,
 ) -> str:
     """SDFormat 1.9 text of the model; mesh URIs are relative to the ``.sdf`` file."""
+    hydroelastic = hydroelastic_mode(hydroelastic)
     i = model.inertia
     r, g, b = model.rgb
     lines = [
@@ -325,8 +387,16 @@ def sdf_text(
             f"        <geometry><mesh><uri>{file_name}</uri>{convex_tag}</mesh></geometry>",
             "        <drake:proximity_properties>",
         ]
-        if hydroelastic:
+        if hydroelastic == "rigid":
             lines.append("          <drake:rigid_hydroelastic/>")
+        elif hydroelastic == "compliant":
+            lines += [
+                "          <drake:compliant_hydroelastic/>",
+                f"          <drake:hydroelastic_modulus>{_f(compliant.modulus)}</drake:hydroelastic_modulus>",
+                f"          <drake:mesh_resolution_hint>{_f(compliant.resolution_hint)}</drake:mesh_resolution_hint>",
+                f"          <drake:hunt_crossley_dissipation>{_f(compliant.hunt_crossley_dissipation)}"
+                "</drake:hunt_crossley_dissipation>",
+            ]
         lines += [
             # Drake's SAP-family solvers use only mu_dynamic; mu_static must not be smaller.
             f"          <drake:mu_dynamic>{_f(model.friction)}</drake:mu_dynamic>",

@@ -232,7 +232,7 @@ class ObjectModel:
         *,
         collision: CollisionMode = "mesh",
         max_collision_faces: int | None = None,
-        hydroelastic: bool = True,
+        hydroelastic: bool | str = "rigid",
     ) -> Path:
         """Writes OBJ meshes and an SDFormat 1.9 model of this object; returns the ``.sdf`` path.
 
@@ -250,11 +250,15 @@ class ObjectModel:
                 non-convex objects (mug, bowl, torus, L-block, tools). Needs the ``coacd`` package.
             max_collision_faces: Triangle bound of the "mesh" collision shape and of the convex hull;
                 None uses `ObjectModel.max_collision_faces`.
-            hydroelastic: Declare the collision geometry ``<drake:rigid_hydroelastic/>``; it then makes
-                hydroelastic contact with compliant hydroelastic geometry (the hand's pads).
+            hydroelastic: ``"rigid"`` (or True): ``<drake:rigid_hydroelastic/>``, hydroelastic contact
+                with compliant geometry only (the hand's pads). ``"compliant"``: compliant convex pieces
+                (`drake_export.CompliantObjectProperties`), hydroelastic contact with the rigid table
+                too, so the object rests on a patch instead of one point; needs a convex ``collision``.
+                ``"none"`` (or False): point contact only.
 
         Raises:
-            ValueError: unknown ``collision`` mode or a bad face bound.
+            ValueError: unknown ``collision`` or ``hydroelastic`` mode, compliant with "mesh", or a bad
+                face bound.
             adadex_drake.objects.drake_export.MissingDependencyError: ``"convex_decomposition"``
                 without ``coacd`` installed.
         """

@@ -171,7 +171,7 @@ def drake_model_path(
     scale: float = 1.0,
     collision: CollisionMode = "mesh",
     max_collision_faces: int | None = None,
-    hydroelastic: bool = True,
+    hydroelastic: bool | str = "rigid",
 ) -> tuple[ObjectModel, Path]:
     """Resolves ``spec`` and writes (or reuses) its Drake model under ``cache_dir() / "objects"``.
 
