@@ -40,6 +40,33 @@ def test_station_exports_the_documented_ports():
     assert station.plant.num_positions() == 28 + 7
 
 
+def _hydroelastic_links(station) -> dict[str, bool]:
+    """Hand link name -> whether its collision geometry carries hydroelastic properties; plus "object"."""
+    plant, inspector = station.plant, station.scene_graph.model_inspector()
+
+    def compliant(body) -> bool:
+        return all(inspector.GetProximityProperties(g).HasProperty("hydroelastic", "compliance_type")
+                   for g in plant.GetCollisionGeometriesForBody(body))
+
+    bodies = {link.name: plant.GetBodyByName(link.name, station.hand.instance) for link in station.hand.spec.links}
+    links = {name: compliant(body) for name, body in bodies.items() if plant.GetCollisionGeometriesForBody(body)}
+    links["object"] = compliant(station.object_body)
+    return links
+
+
+@pytest.mark.parametrize("contact, hand_skin, expected", [
+    ("point", "all", "none"), ("hydroelastic", "all", "all"), ("hydroelastic", "pads", "pads")])
+def test_contact_model_decides_which_hand_links_are_hydroelastic(contact, hand_skin, expected):
+    scenario = load_scenario(data=f"contact: {contact}\nhand_skin: {hand_skin}\n")
+    station = MakeGraspStation(scenario)
+    links = _hydroelastic_links(station)
+    assert links.pop("object"), "the object is compliant under every contact model (it rests on the table)"
+    pads = {pad.link for pad in station.hand.spec.pads}
+    want = {"none": set(), "all": set(links), "pads": pads}[expected]
+    assert {name for name, hydro in links.items() if hydro} == want
+    assert station.plant.get_contact_model().name == "kHydroelasticWithFallback"
+
+
 def test_desired_state_holds_the_hand_where_commanded():
     station = MakeGraspStation(_scenario())
     from pydrake.systems.analysis import Simulator

@@ -75,6 +75,10 @@ class Scenario:
     object_scale: float = 1.0
     object_collision: str = "auto"
     contact: str = "hydroelastic"
+    #: Under contact "hydroelastic": "all" (every link's skin compliant) or "pads" (only the links with a
+    #: tactile pad, the distal links and the palm; the others touch through point contact). "pads" runs the
+    #: default episode 1.6-2x faster but moves the grip's force between the links (docs/performance.md).
+    hand_skin: str = "all"
     seed: int = 0
     plant: MultibodyPlantConfig = field(default_factory=_default_plant_config)
     table: TableConfig = field(default_factory=TableConfig)
@@ -92,6 +96,8 @@ class Scenario:
             raise ValueError(f"scenario.contact must be one of {sorted(CONTACT_MODELS)}, got {self.contact!r}")
         if self.object_collision not in ("auto", "mesh", "convex_hull", "convex_decomposition"):
             raise ValueError(f"scenario.object_collision {self.object_collision!r} is not a collision mode")
+        if self.hand_skin not in ("pads", "all"):
+            raise ValueError(f"scenario.hand_skin must be 'pads' or 'all', got {self.hand_skin!r}")
         if self.object_scale <= 0:
             raise ValueError("scenario.object_scale must be > 0")
         if self.plant.time_step <= 0:

@@ -37,7 +37,7 @@ from adadex_drake.config.perception import default_cameras
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
-from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact
+from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact, pad_link_names
 from adadex_drake.objects.drake_export import body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
@@ -164,6 +164,8 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     ApplyHandCollisionFilters(hand, scene_graph)
     if scenario.contact == "point":
         UseHandPointContact(hand, scene_graph)
+    elif scenario.hand_skin == "pads":
+        UseHandPointContact(hand, scene_graph, keep_links=pad_link_names(hand))
     plant.Finalize()
 
     desired = builder.AddNamedSystem("hand_desired_to_plant", HandDesiredStateToPlant(hand))

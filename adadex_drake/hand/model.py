@@ -226,6 +226,11 @@ def hand_collision_geometries(hand: HandModel) -> dict[str, list]:
         hand.plant.GetBodyByName(link.name, hand.instance))) for link in hand.spec.links}
 
 
+def pad_link_names(hand: HandModel) -> set[str]:
+    """Names of the links that carry a tactile pad (the five distal links and the palm)."""
+    return {pad.link for pad in hand.spec.pads}
+
+
 def ApplyHandCollisionFilters(hand: HandModel, scene_graph: SceneGraph) -> None:
     """Filters every collision inside the hand except `spec.collision_pairs`."""
     geoms = hand_collision_geometries(hand)
@@ -236,17 +241,20 @@ def ApplyHandCollisionFilters(hand: HandModel, scene_graph: SceneGraph) -> None:
     scene_graph.collision_filter_manager().Apply(decl)
 
 
-def UseHandPointContact(hand: HandModel, scene_graph: SceneGraph) -> None:
-    """Strips the hand's hydroelastic properties (call before the plant's context exists).
+def UseHandPointContact(hand: HandModel, scene_graph: SceneGraph, *, keep_links=()) -> None:
+    """Strips the hydroelastic properties of the hand's links but `keep_links` (names; call before the
+    plant's context exists).
 
-    Every hand collision geometry keeps its friction, point-contact stiffness and Hunt-Crossley
-    dissipation, so under ``hydroelastic_with_fallback`` the hand touches everything through point contact
-    while compliant objects still rest on the rigid table through hydroelastic patches (the station's
-    ``contact: point``).
+    A stripped geometry keeps its friction, point-contact stiffness and Hunt-Crossley dissipation, so under
+    ``hydroelastic_with_fallback`` it touches everything through point contact while compliant objects still
+    rest on the rigid table through hydroelastic patches (the station's ``contact: point``, and under
+    ``contact: hydroelastic`` the links without a tactile pad).
     """
     inspector = scene_graph.model_inspector()
     source_id = hand.plant.get_source_id()
-    for ids in hand_collision_geometries(hand).values():
+    for link, ids in hand_collision_geometries(hand).items():
+        if link in keep_links:
+            continue
         for geometry_id in ids:
             old = inspector.GetProximityProperties(geometry_id)
             props = ProximityProperties()

@@ -53,7 +53,11 @@ class HandDesiredStateToPlant(LeafSystem):
         self._order = np.array(hand.actuator_joint_order())
         self._chart_index = self.DeclareNumericParameter(BasicVector(_chart_vector(RigidTransform())))
         self._input = self.DeclareVectorInputPort("hand.desired_state", STATE_DIM)
-        self._output = self.DeclareVectorOutputPort("plant_desired_state", 56, self._calc)
+        # Recomputed only when the command or the chart changes (the plant reads it at every 5 ms step; the
+        # sequencer commands at 10 ms), not at every step's time advance.
+        self._output = self.DeclareVectorOutputPort(
+            "plant_desired_state", 56, self._calc,
+            prerequisites_of_calc={self._input.ticket(), self.all_parameters_ticket()})
 
     def get_desired_state_input_port(self):
         return self._input
