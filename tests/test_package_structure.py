@@ -120,4 +120,4 @@ def test_the_config_package_imports_nothing_heavy_and_for_trial_leaves_the_scena
     trial = base.for_trial("mug_01", 2**31 + 7, scale=1.5)
     assert (trial.object, trial.object_scale, trial.seed, trial.point_cloud.seed) == ("mug_01", 1.5, 2**31 + 7, 7)
     assert (base.object, base.object_scale, base.seed, base.point_cloud.seed) == ("box_00", 1.0, 4, 0)
-    assert trial.sequencer is not base.sequencer and trial.plant.contact_model == "point"
+    assert trial.sequencer is not base.sequencer and trial.plant.contact_model == "hydroelastic_with_fallback"
