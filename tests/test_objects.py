@@ -503,3 +503,21 @@ def test_export_errors_are_clear(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     monkeypatch.setitem(sys.modules, "coacd", None)  # makes `import coacd` fail
     with pytest.raises(MissingDependencyError, match="pip install coacd"):
         model.write_drake_model(tmp_path, collision="convex_decomposition")
+
+
+def test_a_coacd_crash_is_a_clear_error_and_the_station_falls_back_to_the_hull(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """CoACD runs in a child process: a segfault there (seen on a pybullet mesh) is an error, not a crash."""
+    crash = (sys.executable, "-c", "import ctypes, sys; ctypes.string_at(0)")  # SIGSEGV in the child
+    monkeypatch.setattr(drake_export, "COACD_CHILD_COMMAND", crash)
+    model = get_object("torus_00")
+    with pytest.raises(drake_export.ConvexDecompositionError, match="killed by signal 11"):
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+
+    from adadex_drake.config.scenario import Scenario
+    from adadex_drake.diagrams.station import MakeGraspStation
+
+    monkeypatch.setenv("ADADEX_CACHE", str(tmp_path / "cache"))
+    with pytest.warns(RuntimeWarning, match="using its convex hull"):
+        station = MakeGraspStation(Scenario(object="torus_00", contact="point").validate())
+    assert len(station.plant.GetCollisionGeometriesForBody(station.object_body)) == 1

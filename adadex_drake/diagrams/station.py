@@ -20,6 +20,8 @@ Exported ports (the shared ones are the same in simulation and on hardware):
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from pydrake.geometry import (
     AddContactMaterial,
@@ -38,7 +40,7 @@ from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
 from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact, pad_link_names
-from adadex_drake.objects.drake_export import body_name
+from adadex_drake.objects.drake_export import ConvexDecompositionError, body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
 from adadex_drake.systems.hand_point_cloud import HandPointCloud
@@ -158,8 +160,16 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     hand = AddShadowHand(plant)
     model = resolve_object(scenario.object, scale=scenario.object_scale)
     collision = object_collision_mode(scenario, model)
-    sdf = model.write_drake_model(cache_dir() / "objects", collision=collision,
-                                  hydroelastic=object_hydroelastic_mode(collision))
+    try:
+        sdf = model.write_drake_model(cache_dir() / "objects", collision=collision,
+                                      hydroelastic=object_hydroelastic_mode(collision))
+    except ConvexDecompositionError as err:
+        if scenario.object_collision != "auto":
+            raise
+        # A mesh CoACD cannot decompose still gets a body: its hull (its cavities and holes close).
+        warnings.warn(f"{model.name}: {err}; using its convex hull as collision geometry", RuntimeWarning,
+                      stacklevel=2)
+        sdf = model.write_drake_model(cache_dir() / "objects", collision="convex_hull", hydroelastic="compliant")
     Parser(plant, "object").AddModels(str(sdf))
     ApplyHandCollisionFilters(hand, scene_graph)
     if scenario.contact == "point":

@@ -13,6 +13,7 @@ See ``docs/objects.md`` for the frames, the splits and the contact-geometry choi
 from adadex_drake.objects.drake_export import (
     COLLISION_MODES,
     CollisionMode,
+    ConvexDecompositionError,
     ConvexDecompositionSettings,
     MissingDependencyError,
     body_name,
@@ -53,6 +54,7 @@ __all__ = [
     "TRAIN_CATEGORIES",
     "CategorySpec",
     "CollisionMode",
+    "ConvexDecompositionError",
     "ConvexDecompositionSettings",
     "MeshImportError",
     "MissingDependencyError",

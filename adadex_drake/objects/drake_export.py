@@ -32,6 +32,8 @@ import hashlib
 import importlib.metadata
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import warnings
 from dataclasses import asdict, dataclass
@@ -277,41 +279,56 @@ def snapped_hull(vertices: np.ndarray, grid: float = _HULL_GRID) -> trimesh.Trim
     return trimesh.convex.convex_hull(snapped)
 
 
+class ConvexDecompositionError(AdadexError, RuntimeError):
+    """CoACD failed or crashed on a mesh (it runs in a child process, so a crash is only this error)."""
+
+
+#: The command that runs `adadex_drake.objects.coacd_child` (a module attribute so tests can replace it).
+COACD_CHILD_COMMAND = (sys.executable, "-m", "adadex_drake.objects.coacd_child")
+
+
 def convex_decomposition(
     mesh: trimesh.Trimesh, settings: ConvexDecompositionSettings = DEFAULT_DECOMPOSITION
 ) -> list[trimesh.Trimesh]:
     """Approximate convex decomposition with CoACD; returns closed convex pieces in the mesh's frame.
 
+    CoACD runs in a child process (`adadex_drake.objects.coacd_child`): a crash in its native code
+    becomes a `ConvexDecompositionError` here instead of killing the caller.
+
     Raises:
         MissingDependencyError: ``coacd`` is not installed.
+        ConvexDecompositionError: CoACD crashed, failed or returned no piece with volume.
     """
     try:
-        import coacd
+        import coacd  # noqa: F401 (the child imports it; this checks it is there)
     except ImportError as err:
         raise MissingDependencyError(
             "collision='convex_decomposition' needs the 'coacd' package (pip install coacd). Without it,"
-            " use collision='mesh' with hydroelastic contact, or 'convex_hull' for convex objects."
+            " use collision='convex_hull' (or 'mesh' with rigid hydroelastic contact)."
         ) from err
-    coacd.set_log_level("error")
-    parts = coacd.run_coacd(
-        coacd.Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32)),
-        threshold=settings.threshold,
-        max_convex_hull=settings.max_convex_hull,
-        resolution=settings.resolution,
-        preprocess_mode=settings.preprocess_mode,
-        mcts_iterations=settings.mcts_iterations,
-        mcts_max_depth=settings.mcts_max_depth,
-        max_ch_vertex=settings.max_ch_vertex,
-        seed=settings.seed,
-    )
+    with tempfile.TemporaryDirectory(prefix="adadex_coacd_") as tmp:
+        source, target = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(source, vertices=np.asarray(mesh.vertices, dtype=np.float64),
+                 faces=np.asarray(mesh.faces, dtype=np.int64), threshold=settings.threshold,
+                 max_convex_hull=settings.max_convex_hull, resolution=settings.resolution,
+                 preprocess_mode=settings.preprocess_mode, mcts_iterations=settings.mcts_iterations,
+                 mcts_max_depth=settings.mcts_max_depth, max_ch_vertex=settings.max_ch_vertex, seed=settings.seed)
+        proc = subprocess.run([*COACD_CHILD_COMMAND, str(source), str(target)], capture_output=True, text=True)
+        if proc.returncode != 0 or not target.is_file():
+            how = f"was killed by signal {-proc.returncode}" if proc.returncode < 0 else f"exited {proc.returncode}"
+            detail = proc.stderr.strip().splitlines()[-1:] if proc.stderr else []
+            raise ConvexDecompositionError(
+                f"CoACD {how} on a {len(mesh.faces)}-face mesh{': ' + detail[0] if detail else ''}")
+        with np.load(target) as out:
+            parts = [(out[f"piece_{i}_vertices"], out[f"piece_{i}_faces"]) for i in range(len(out.files) // 2)]
     pieces = []
-    for vertices, faces in parts:
+    for vertices, _faces in parts:
         hull = snapped_hull(vertices)
         # Slivers with no volume add queries but no contact: drop them.
         if hull.volume > 1e-12:
             pieces.append(hull)
     if not pieces:
-        raise RuntimeError("CoACD returned no convex piece with positive volume")
+        raise ConvexDecompositionError("CoACD returned no convex piece with positive volume")
     # CoACD's piece order depends on its tree search; sort by centroid for a stable file order.
     pieces.sort(key=lambda p: tuple(np.round(p.center_mass, 9)))
     return pieces

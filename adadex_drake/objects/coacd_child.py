@@ -1,0 +1,33 @@
+"""Runs CoACD in a child process: ``python -m adadex_drake.objects.coacd_child IN.npz OUT.npz``.
+
+CoACD is native code that can crash on meshes it does not expect (measured: a segfault on pybullet's
+``teddy2_VHACD_CHs.obj``, a union of overlapping hulls), and a crash in the caller's process would take a
+whole evaluation or collection down with it. `drake_export.convex_decomposition` therefore runs it here.
+IN.npz holds ``vertices`` (V, 3), ``faces`` (F, 3) and the settings as scalars; OUT.npz gets
+``piece_<i>_vertices`` / ``piece_<i>_faces`` for every piece CoACD returns.
+"""
+
+import sys
+
+import numpy as np
+
+
+def main(argv: list[str]) -> int:
+    import coacd
+
+    source, target = argv
+    data = np.load(source)
+    settings = {k: data[k].item() for k in data.files if k not in ("vertices", "faces")}
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(coacd.Mesh(data["vertices"].astype(np.float64), data["faces"].astype(np.int32)),
+                            **settings)
+    arrays = {}
+    for i, (vertices, faces) in enumerate(parts):
+        arrays[f"piece_{i}_vertices"] = np.asarray(vertices, dtype=np.float64)
+        arrays[f"piece_{i}_faces"] = np.asarray(faces, dtype=np.int64)
+    np.savez(target, **arrays)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
