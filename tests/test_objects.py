@@ -521,3 +521,20 @@ def test_a_coacd_crash_is_a_clear_error_and_the_station_falls_back_to_the_hull(
     with pytest.warns(RuntimeWarning, match="using its convex hull"):
         station = MakeGraspStation(Scenario(object="torus_00", contact="point").validate())
     assert len(station.plant.GetCollisionGeometriesForBody(station.object_body)) == 1
+
+
+def test_a_coacd_crash_is_recorded_so_the_next_build_does_not_rerun_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = get_object("torus_00")
+    monkeypatch.setattr(drake_export, "COACD_CHILD_COMMAND",
+                        (sys.executable, "-c", "import ctypes; ctypes.string_at(0)"))
+    with pytest.raises(drake_export.ConvexDecompositionError, match="killed by signal 11"):
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+    # A child that would now "succeed" without output is not run: the recorded crash is raised.
+    monkeypatch.setattr(drake_export, "COACD_CHILD_COMMAND", (sys.executable, "-c", "pass"))
+    with pytest.raises(drake_export.ConvexDecompositionError, match="signal 11.*recorded in .*delete it"):
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+    (failure,) = tmp_path.glob("*.failed")
+    failure.unlink()
+    with pytest.raises(drake_export.ConvexDecompositionError, match="exited 0"):
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")

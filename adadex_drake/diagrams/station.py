@@ -169,7 +169,8 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
         # A mesh CoACD cannot decompose still gets a body: its hull (its cavities and holes close).
         warnings.warn(f"{model.name}: {err}; using its convex hull as collision geometry", RuntimeWarning,
                       stacklevel=2)
-        sdf = model.write_drake_model(cache_dir() / "objects", collision="convex_hull", hydroelastic="compliant")
+        sdf = model.write_drake_model(cache_dir() / "objects", collision="convex_hull",
+                                      hydroelastic=object_hydroelastic_mode("convex_hull"))
     Parser(plant, "object").AddModels(str(sdf))
     ApplyHandCollisionFilters(hand, scene_graph)
     if scenario.contact == "point":

@@ -3,8 +3,8 @@
 CoACD is native code that can crash on meshes it does not expect (measured: a segfault on pybullet's
 ``teddy2_VHACD_CHs.obj``, a union of overlapping hulls), and a crash in the caller's process would take a
 whole evaluation or collection down with it. `drake_export.convex_decomposition` therefore runs it here.
-IN.npz holds ``vertices`` (V, 3), ``faces`` (F, 3) and the settings as scalars; OUT.npz gets
-``piece_<i>_vertices`` / ``piece_<i>_faces`` for every piece CoACD returns.
+IN.npz holds ``vertices`` (V, 3), ``faces`` (F, 3) and the settings as scalars; OUT.npz gets the
+vertices of every piece CoACD returns as ``piece_<i>`` (the caller takes each piece's hull).
 """
 
 import sys
@@ -21,11 +21,7 @@ def main(argv: list[str]) -> int:
     coacd.set_log_level("error")
     parts = coacd.run_coacd(coacd.Mesh(data["vertices"].astype(np.float64), data["faces"].astype(np.int32)),
                             **settings)
-    arrays = {}
-    for i, (vertices, faces) in enumerate(parts):
-        arrays[f"piece_{i}_vertices"] = np.asarray(vertices, dtype=np.float64)
-        arrays[f"piece_{i}_faces"] = np.asarray(faces, dtype=np.int64)
-    np.savez(target, **arrays)
+    np.savez(target, **{f"piece_{i}": np.asarray(vertices, dtype=np.float64) for i, (vertices, _) in enumerate(parts)})
     return 0
 
 

@@ -32,6 +32,7 @@ import hashlib
 import importlib.metadata
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -167,8 +168,22 @@ def write_drake_model(
     sdf_path = final_dir / f"{model.name}.sdf"
     if sdf_path.is_file():
         return sdf_path
+    # A decomposition that crashed CoACD is recorded beside the cache folders, so the next station build of
+    # the same object (every trial of an evaluation) does not run the crash again.
+    failure = final_dir.with_name(final_dir.name + ".failed")
+    if failure.is_file():
+        raise ConvexDecompositionError(f"{failure.read_text(encoding='utf-8')} (recorded in {failure}; delete it"
+                                       " to retry)")
 
-    collision_meshes = _collision_meshes(model, collision, max_collision_faces, decomposition)
+    try:
+        collision_meshes = _collision_meshes(model, collision, max_collision_faces, decomposition)
+    except ConvexDecompositionError as err:
+        if err.deterministic:
+            directory.mkdir(parents=True, exist_ok=True)
+            tmp = failure.with_name(f".{failure.name}.{os.getpid()}")
+            tmp.write_text(str(err), encoding="utf-8")
+            os.replace(tmp, failure)
+        raise
     files = {"visual.obj": _obj_text(model.mesh, f"{model.name} visual mesh, metres, object frame O")}
     if len(collision_meshes) == 1 and collision != "convex_decomposition":
         collision_files = ["collision.obj"]
@@ -280,7 +295,15 @@ def snapped_hull(vertices: np.ndarray, grid: float = _HULL_GRID) -> trimesh.Trim
 
 
 class ConvexDecompositionError(AdadexError, RuntimeError):
-    """CoACD failed or crashed on a mesh (it runs in a child process, so a crash is only this error)."""
+    """CoACD failed or crashed on a mesh (it runs in a child process, so a crash is only this error).
+
+    deterministic: False when the child was killed from outside (SIGKILL: the OOM killer, a user), which a
+    retry may survive; `write_drake_model` records only deterministic failures.
+    """
+
+    def __init__(self, message: str, *, deterministic: bool = True):
+        super().__init__(message)
+        self.deterministic = deterministic
 
 
 #: The command that runs `adadex_drake.objects.coacd_child` (a module attribute so tests can replace it).
@@ -318,11 +341,12 @@ def convex_decomposition(
             how = f"was killed by signal {-proc.returncode}" if proc.returncode < 0 else f"exited {proc.returncode}"
             detail = proc.stderr.strip().splitlines()[-1:] if proc.stderr else []
             raise ConvexDecompositionError(
-                f"CoACD {how} on a {len(mesh.faces)}-face mesh{': ' + detail[0] if detail else ''}")
+                f"CoACD {how} on a {len(mesh.faces)}-face mesh{': ' + detail[0] if detail else ''}",
+                deterministic=proc.returncode != -signal.SIGKILL)
         with np.load(target) as out:
-            parts = [(out[f"piece_{i}_vertices"], out[f"piece_{i}_faces"]) for i in range(len(out.files) // 2)]
+            parts = [out[f"piece_{i}"] for i in range(len(out.files))]
     pieces = []
-    for vertices, _faces in parts:
+    for vertices in parts:
         hull = snapped_hull(vertices)
         # Slivers with no volume add queries but no contact: drop them.
         if hull.volume > 1e-12:
