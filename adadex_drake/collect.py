@@ -20,7 +20,14 @@ from adadex_drake.data.collector import load_collect_config, plan_tasks, provena
 from adadex_drake.data.pairs import METRICS, PAIR_KINDS, PAPER_PAIRING, PairingRule, write_pairs
 from adadex_drake.data.stats import format_stats, write_report
 from adadex_drake.data.store import AttemptStore, shard_name
-from adadex_drake.objects.registry import SPLITS, UnknownObjectError, get_object, list_objects
+from adadex_drake.objects.registry import (
+    SPLITS,
+    TRAIN_EXTRA_SPLIT,
+    UnknownObjectError,
+    get_object,
+    list_objects,
+    list_training_extras,
+)
 
 
 def _objects(split: str, names: str | None) -> list[str]:
@@ -29,6 +36,8 @@ def _objects(split: str, names: str | None) -> list[str]:
         for n in out:
             get_object(n)  # raises UnknownObjectError with the list of names
         return out
+    if split == TRAIN_EXTRA_SPLIT:
+        return [e.name for e in list_training_extras()]
     splits = SPLITS if split == "all" else (split,)
     return [e.name for s in splits for e in list_objects(s)]
 
@@ -36,7 +45,9 @@ def _objects(split: str, names: str | None) -> list[str]:
 def _run(argv) -> int:
     p = argparse.ArgumentParser(prog="python -m adadex_drake.collect", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--split", default="seen", choices=[*SPLITS, "all"])
+    p.add_argument("--split", default="seen", choices=[*SPLITS, "all", TRAIN_EXTRA_SPLIT],
+                   help=f"objects to collect on; {TRAIN_EXTRA_SPLIT}: the registry's training-only extras "
+                        "(more instances of the training categories, some lying on their side)")
     p.add_argument("--objects", help="comma-separated registry names (default: every object of --split)")
     p.add_argument("--attempts-per-object", type=int, default=200)
     p.add_argument("--out", required=True, help="store directory (created, or resumed if it exists)")

@@ -34,6 +34,7 @@ from adadex_drake.objects import (
     MASS_RANGE,
     SPLITS,
     TRAIN_CATEGORIES,
+    TRAIN_EXTRA_SPLIT,
     MeshImportError,
     MissingDependencyError,
     ObjectModel,
@@ -42,6 +43,7 @@ from adadex_drake.objects import (
     cache_dir,
     get_object,
     list_objects,
+    list_training_extras,
     load_user_mesh,
     make_object,
     resolve_object,
@@ -163,6 +165,26 @@ def test_registry_splits_follow_the_protocol() -> None:
         assert e.name.startswith(e.category + "_") and e.name[-2:].isdigit()
     with pytest.raises(ValueError, match="unknown split"):
         list_objects("train")
+
+
+def test_training_extras_are_training_categories_outside_the_splits() -> None:
+    extras = list_training_extras()
+    assert len(extras) == 34
+    assert {e.category for e in extras} == set(TRAIN_CATEGORIES)
+    assert {e.split for e in extras} == {TRAIN_EXTRA_SPLIT}
+    names = {e.name for e in extras}
+    assert len(names) == 34 and not names & {e.name for e in list_objects()}, "extras are never evaluated"
+    assert not {(e.category, e.seed) for e in extras} & {(e.category, e.seed) for e in list_objects()}
+    lying = [e for e in extras if dict(e.params).get("lying")]
+    assert {e.category for e in lying} == {"box", "cylinder", "bottle"} and len(lying) == 15
+    # A can on its side: its axis (the longest extent) is horizontal, its centre of mass at the origin and
+    # its lowest points on the bottom plane, like every other object.
+    can = get_object("cylinder_x02")
+    assert can.split == TRAIN_EXTRA_SPLIT and can.name == "cylinder_x02"
+    upright = make_object("cylinder", can.seed)
+    assert can.extents[1] == pytest.approx(upright.extents[2]) and can.extents[2] == pytest.approx(upright.extents[0])
+    np.testing.assert_allclose(can.mesh.center_mass, 0.0, atol=1e-9)
+    assert can.mass == pytest.approx(upright.mass)
 
 
 def test_registry_seeds_are_stable() -> None:

@@ -23,6 +23,7 @@ from adadex_drake.objects.registry import list_objects
 TOLERANCE = 2e-3  # m
 
 CATEGORY_OBJECTS = sorted({e.category: e.name for e in reversed(list_objects())}.values())
+LYING_OBJECTS = ["bottle_x03"]  # a training extra on its side: it rests on a line, and may roll
 
 
 def _ring_mesh(path: Path) -> str:
@@ -69,7 +70,7 @@ def _collision_vertices_O(station) -> np.ndarray:
 
 
 @pytest.mark.parametrize("contact", ["point", "hydroelastic"])
-@pytest.mark.parametrize("object_name", CATEGORY_OBJECTS)
+@pytest.mark.parametrize("object_name", CATEGORY_OBJECTS + LYING_OBJECTS)
 def test_registry_objects_rest_on_the_table(object_name: str, contact: str) -> None:
     lowest, frame_z, top_z = _settle(object_name, contact)
     print(f"\n{object_name} {contact}: lowest point {1000 * (lowest.min() - top_z):+.2f} to "

@@ -276,12 +276,22 @@ CATEGORIES: dict[str, CategorySpec] = {
 }
 
 
+def lay_down(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The solid turned 90 deg about x (its z axis along y), centre of mass kept at the origin: a can or
+    bottle on its side, a box on its long face. Returns a new mesh."""
+    out = mesh.copy()
+    out.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1.0, 0.0, 0.0]))
+    out.apply_translation(-np.asarray(out.center_mass))
+    return out
+
+
 def make_object(
     category: str,
     seed: int,
     *,
     name: str | None = None,
     split: str = "user",
+    lying: bool = False,
     **params: float,
 ) -> ObjectModel:
     """Builds the `ObjectModel` of ``category`` from ``seed`` (same seed, same object, bit for bit).
@@ -291,6 +301,7 @@ def make_object(
         seed: Non-negative integer seeding ``numpy.random.default_rng``.
         name: Model name; default ``"<category>_s<seed>"``.
         split: The split the object belongs to (see `object_model.SPLIT_NAMES`).
+        lying: Turn the built solid onto its side (`lay_down`): the other stable pose of a can or a box.
         **params: Fixed dimensions passed to the generator (e.g. ``size=`` for a box).
 
     Raises:
@@ -302,6 +313,8 @@ def make_object(
         raise ValueError(f"seed must be a non-negative integer, got {seed}")
     spec = CATEGORIES[category]
     mesh = spec(np.random.default_rng(int(seed)), **params)
+    if lying:
+        mesh = lay_down(mesh)
     lo, hi = MASS_RANGE
     nominal_mass = spec.density * float(mesh.volume)
     density = float(np.clip(nominal_mass, lo, hi)) / float(mesh.volume)

@@ -6,6 +6,12 @@ Following AdaDexGrasp's protocol (train on some objects, test on new instances a
 - ``unseen_objects`` (15): new instances (other seeds) of the same 6 categories.
 - ``unseen_categories`` (15): the 3 held-out categories `HELDOUT_CATEGORIES`.
 
+Besides the splits, ``train_extra`` (`TRAIN_EXTRA_SPLIT`, `list_training_extras`) holds 34 more objects of
+the 6 training categories for training data only (``collect --split train_extra``), never evaluated:
+new instances, and cans, bottles and boxes lying on their side (`procedural.lay_down`), so the learned
+models see elongated objects lying on the table and grasps off their centre of mass, which the 20 upright
+seen objects never show. Their names are ``<category>_x<NN>``.
+
 Names are ``<category>_<NN>``, numbered per category across the splits in the order above (``box_00``
 to ``box_03`` are seen, ``box_04`` to ``box_06`` unseen objects), so every name is unique.
 
@@ -41,6 +47,14 @@ _SPLIT_COUNTS: dict[str, dict[str, int]] = {
 
 SPLITS: tuple[str, ...] = tuple(_SPLIT_COUNTS)
 """The evaluation splits, in order: ``("seen", "unseen_objects", "unseen_categories")``."""
+
+TRAIN_EXTRA_SPLIT = "train_extra"
+"""Training-only objects of the `TRAIN_CATEGORIES` (not an evaluation split; see the module docstring)."""
+
+# Training extras per category: (upright, lying on the side).
+_EXTRA_COUNTS: dict[str, tuple[int, int]] = {
+    "box": (3, 5), "cylinder": (2, 5), "bottle": (2, 5), "mug": (3, 0), "bowl": (3, 0), "fruit": (6, 0),
+}
 
 # Fixed dimensions (m) for objects other modules and tests rely on.
 _PINNED_PARAMS: dict[str, dict[str, object]] = {
@@ -99,8 +113,20 @@ def _build_entries() -> tuple[ObjectEntry, ...]:
     return tuple(entries)
 
 
+def _build_extra_entries() -> tuple[ObjectEntry, ...]:
+    entries = []
+    for category, (upright, lying) in _EXTRA_COUNTS.items():
+        for index in range(upright + lying):
+            name = f"{category}_x{index:02d}"
+            params = (("lying", True),) if index >= upright else ()
+            entries.append(ObjectEntry(TRAIN_EXTRA_SPLIT, category, name, stable_seed(TRAIN_EXTRA_SPLIT, name),
+                                       params))
+    return tuple(entries)
+
+
 _ENTRIES: tuple[ObjectEntry, ...] = _build_entries()
-_BY_NAME: dict[str, ObjectEntry] = {e.name: e for e in _ENTRIES}
+_EXTRA_ENTRIES: tuple[ObjectEntry, ...] = _build_extra_entries()
+_BY_NAME: dict[str, ObjectEntry] = {e.name: e for e in (*_ENTRIES, *_EXTRA_ENTRIES)}
 
 
 class UnknownObjectError(AdadexError, KeyError):
@@ -121,6 +147,11 @@ def list_objects(split: str | None = None) -> list[ObjectEntry]:
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; splits: {', '.join(SPLITS)}")
     return [e for e in _ENTRIES if e.split == split]
+
+
+def list_training_extras() -> list[ObjectEntry]:
+    """The training-only objects of `TRAIN_EXTRA_SPLIT`, in registry order (not in `list_objects`)."""
+    return list(_EXTRA_ENTRIES)
 
 
 def get_object(name: str) -> ObjectModel:
