@@ -77,9 +77,14 @@ def _run(argv) -> int:
     if done:
         rows, _ = store.read_all(fields=["success"])
         successes = int(rows["success"].sum())
-    print(f"{len(objects)} objects, {len(tasks)} shards: {len(done)} already done, {len(todo)} to collect "
-          f"({args.contact} contact, {args.workers if not args.ray else 'ray'} workers, seed {args.seed})")
-    bar = tqdm(total=len(tasks) * config.attempts_per_shard, initial=len(done) * config.attempts_per_shard,
+    # A store may hold other objects' shards too (a training-extras command run into an existing store):
+    # the counts below are of this command's shards.
+    planned_done = len(tasks) - len(todo)
+    other = len(done) - planned_done
+    print(f"{len(objects)} objects, {len(tasks)} shards: {planned_done} already done, {len(todo)} to collect "
+          f"({args.contact} contact, {args.workers if not args.ray else 'ray'} workers, seed {args.seed})"
+          + (f"; the store holds {other} other shards" if other else ""))
+    bar = tqdm(total=len(tasks) * config.attempts_per_shard, initial=planned_done * config.attempts_per_shard,
                unit="attempt", smoothing=0.1)
     try:
         for s in run_tasks(todo, workers=args.workers, ray_address=args.ray):
