@@ -341,3 +341,14 @@ def test_worker_pools_are_replaced_in_chunks_without_hanging(tmp_path, monkeypat
     tasks = plan_tasks(str(store.path), ["box_00", "cylinder_00", "box_01"], 1, 0, _scenario(), cfg, provenance(0))
     done = list(run_tasks(tasks, workers=2))
     assert sorted(s.name for s in done) == sorted(store.shard_names()) and len(done) == 3
+
+
+def test_collect_plans_the_training_extras_only_with_their_split():
+    from adadex_drake.collect import _objects
+    from adadex_drake.objects import TRAIN_EXTRA_SPLIT, list_objects, list_training_extras
+
+    extras = _objects(TRAIN_EXTRA_SPLIT, None)
+    assert extras == [e.name for e in list_training_extras()] and "bottle_x03" in extras
+    everything = _objects("all", None)
+    assert len(everything) == len(list_objects()) and not set(extras) & set(everything)
+    assert _objects("seen", "bottle_x03,box_00") == ["bottle_x03", "box_00"]  # by name, like any object
