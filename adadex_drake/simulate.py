@@ -54,10 +54,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from adadex_drake.objects.registry import DEFAULT_OBJECT, list_objects
+    from adadex_drake.objects.registry import DEFAULT_OBJECT, list_objects, list_training_extras
 
-    if args.list_objects:
-        for e in list_objects():
+    if args.list_objects:  # the evaluation splits, then the training-only extras
+        for e in [*list_objects(), *list_training_extras()]:
             print(f"{e.split}\t{e.category}\t{e.name}")
         return 0
     if args.lcm_url is not None and not args.hardware:

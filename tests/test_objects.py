@@ -560,3 +560,12 @@ def test_a_coacd_crash_is_recorded_so_the_next_build_does_not_rerun_it(
     failure.unlink()
     with pytest.raises(drake_export.ConvexDecompositionError, match="exited 0"):
         model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+
+
+def test_simulate_lists_the_splits_then_the_training_extras(capsys: pytest.CaptureFixture) -> None:
+    from adadex_drake.simulate import main
+
+    assert main(["--list-objects"]) == 0
+    rows = [line.split("\t") for line in capsys.readouterr().out.splitlines()]
+    assert [r[2] for r in rows] == [e.name for e in list_objects()] + [e.name for e in list_training_extras()]
+    assert {r[0] for r in rows[50:]} == {TRAIN_EXTRA_SPLIT}
