@@ -177,8 +177,8 @@ def test_training_extras_are_training_categories_outside_the_splits() -> None:
     assert not {(e.category, e.seed) for e in extras} & {(e.category, e.seed) for e in list_objects()}
     lying = [e for e in extras if dict(e.params).get("lying")]
     assert {e.category for e in lying} == {"box", "cylinder", "bottle"} and len(lying) == 15
-    # A can on its side: its axis (the longest extent) is horizontal, its centre of mass at the origin and
-    # its lowest points on the bottom plane, like every other object.
+    # A can on its side: its axis (the longest extent) is horizontal and its centre of mass at the origin,
+    # like every other object; the same solid, so the same mass.
     can = get_object("cylinder_x02")
     assert can.split == TRAIN_EXTRA_SPLIT and can.name == "cylinder_x02"
     upright = make_object("cylinder", can.seed)

@@ -23,6 +23,7 @@ from adadex_drake.objects.object_model import (
     DEFAULT_FRICTION,
     DEFAULT_MAX_COLLISION_FACES,
     SPLIT_NAMES,
+    TRAIN_EXTRA_SPLIT,
     ObjectModel,
 )
 from adadex_drake.objects.procedural import CATEGORIES, MASS_RANGE, CategorySpec, make_object
@@ -31,7 +32,6 @@ from adadex_drake.objects.registry import (
     HELDOUT_CATEGORIES,
     SPLITS,
     TRAIN_CATEGORIES,
-    TRAIN_EXTRA_SPLIT,
     ObjectEntry,
     UnknownObjectError,
     cache_dir,

@@ -25,9 +25,12 @@ import trimesh
 from adadex_drake.objects.drake_export import CollisionMode, write_drake_model
 from adadex_drake.objects.mesh_repair import MeshRepair
 
-SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen_objects", "unseen_categories", "train_extra", "user")
-"""Valid values of `ObjectModel.split`: the three evaluation splits of the paper, the training-only extras
-(`registry.TRAIN_EXTRA_SPLIT`), or a user's object."""
+TRAIN_EXTRA_SPLIT = "train_extra"
+"""Split of the registry's training-only objects (`registry.list_training_extras`; not an evaluation split)."""
+
+SPLIT_NAMES: tuple[str, ...] = ("seen", "unseen_objects", "unseen_categories", TRAIN_EXTRA_SPLIT, "user")
+"""Valid values of `ObjectModel.split`: the three evaluation splits of the paper, the training-only extras,
+or a user's object."""
 
 
 DEFAULT_FRICTION = 0.7

@@ -32,7 +32,7 @@ from pathlib import Path
 from adadex_drake.errors import AdadexError
 from adadex_drake.objects.drake_export import CollisionMode
 from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, load_user_mesh
-from adadex_drake.objects.object_model import ObjectModel
+from adadex_drake.objects.object_model import TRAIN_EXTRA_SPLIT, ObjectModel
 from adadex_drake.objects.procedural import make_object
 
 TRAIN_CATEGORIES: tuple[str, ...] = ("box", "cylinder", "bottle", "mug", "bowl", "fruit")
@@ -47,9 +47,6 @@ _SPLIT_COUNTS: dict[str, dict[str, int]] = {
 
 SPLITS: tuple[str, ...] = tuple(_SPLIT_COUNTS)
 """The evaluation splits, in order: ``("seen", "unseen_objects", "unseen_categories")``."""
-
-TRAIN_EXTRA_SPLIT = "train_extra"
-"""Training-only objects of the `TRAIN_CATEGORIES` (not an evaluation split; see the module docstring)."""
 
 # Training extras per category: (upright, lying on the side).
 _EXTRA_COUNTS: dict[str, tuple[int, int]] = {
