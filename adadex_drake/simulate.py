@@ -104,6 +104,9 @@ def main(argv: list[str] | None = None) -> int:
             repair = pipeline.station.object_model.repair
             if repair is not None and repair.changed:  # an imported mesh: say what the importer did to it
                 print(f"mesh repaired: {repair.summary()}")
+            resting = pipeline.station.object_model.resting
+            if resting is not None and resting.angle > 0:  # an imported mesh the importer turned to rest
+                print(f"mesh set down: {resting.summary()}")
             print(f"method {args.method}")
             result = run_episode(scenario, meshcat=meshcat, record=args.record, push_test=args.push_test,
                                  pipeline=pipeline, max_sim_time=args.max_sim_time)

@@ -2,13 +2,16 @@
 meshes for `evaluate --objects DIR` / `simulate --object FILE`, with each file's URDF scale.
 
     pip install pybullet   # only for its data folder; nothing of pybullet runs
-    python benchmarks/pybullet_objects.py OUT [--random N] [--root PYBULLET_DATA]
+    python benchmarks/pybullet_objects.py OUT [--random N] [--start K] [--no-singles] [--root PYBULLET_DATA]
 
-Takes the single objects (duck, teddy, lego brick, mug, soccer ball) and the first N of the
-1,000 `random_urdfs` (the scanned-looking random objects of Google's grasping work), reading each
+Takes the single objects (duck, teddy, lego brick, mug, soccer ball) and N of the 1,000 `random_urdfs`
+(the scanned-looking random objects of Google's grasping work) from number K on, reading each
 `<mesh filename=... scale=...>` of the URDF's visual so the objects have their simulated size, and writes
 `OUT/scales.json` (file name -> scale) beside the copies. `evaluate --objects` takes one `--scale` for all
 files, so `--bake` writes each mesh already scaled to metres instead (then no scales.json is needed).
+
+The reported real-mesh table (docs/results/pb_v9) uses `--random 7 --bake` (the singles and random 000-006);
+a development folder disjoint from it: `--start 100 --random 20 --no-singles --bake`.
 """
 
 import argparse
@@ -35,7 +38,9 @@ def _visual_mesh(urdf: Path) -> tuple[Path, float] | None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path)
-    p.add_argument("--random", type=int, default=40, help="how many of random_urdfs/000.. to take")
+    p.add_argument("--random", type=int, default=40, help="how many of random_urdfs to take")
+    p.add_argument("--start", type=int, default=0, help="the first random_urdfs number to take")
+    p.add_argument("--no-singles", action="store_true", help="leave out the single objects (duck, teddy, ...)")
     p.add_argument("--root", type=Path, help="pybullet_data folder (default: the installed package's)")
     p.add_argument("--bake", action="store_true", help="write every mesh scaled to metres (for evaluate)")
     args = p.parse_args(argv)
@@ -47,8 +52,11 @@ def main(argv=None) -> int:
             print("pybullet_data not found: pip install pybullet, or pass --root", file=sys.stderr)
             return 2
         root = Path(pybullet_data.getDataPath())
-    urdfs = [root / u for u in SINGLE_OBJECTS] + [root / "random_urdfs" / f"{i:03d}" / f"{i:03d}.urdf"
-                                                  for i in range(args.random)]
+    if not 0 <= args.start and args.start + args.random <= 1000:
+        p.error("random_urdfs holds 000..999: --start + --random must be <= 1000")
+    singles = [] if args.no_singles else [root / u for u in SINGLE_OBJECTS]
+    urdfs = singles + [root / "random_urdfs" / f"{i:03d}" / f"{i:03d}.urdf"
+                       for i in range(args.start, args.start + args.random)]
     args.out.mkdir(parents=True, exist_ok=True)
     scales, missing = {}, []
     for urdf in urdfs:

@@ -49,6 +49,7 @@ from adadex_drake.objects import (
     resolve_object,
 )
 from adadex_drake.objects.registry import stable_seed
+from adadex_drake.objects.resting_face import MIN_TIP_ANGLE, resting_turn
 
 SEEDS = (0, 1, 2, 3, 11)
 
@@ -356,6 +357,49 @@ def test_import_rejects_a_point_cloud_and_a_one_sided_shell(tmp_path: Path) -> N
     trimesh.creation.box((10.0, 8.0, 3.0)).export(str(huge))
     with pytest.raises(MeshImportError, match=r"room.obj.*largest extent is 10 m"):
         load_user_mesh(huge)
+
+
+def _slab(thickness: float, tilt_deg: float = 0.0) -> trimesh.Trimesh:
+    """A slab 12 cm wide and 9 cm tall, `thickness` thick along y, standing on its edge, tilted about x."""
+    slab = trimesh.creation.box(extents=[0.12, thickness, 0.09])
+    slab.apply_transform(trimesh.transformations.rotation_matrix(np.radians(tilt_deg), [1.0, 0.0, 0.0]))
+    return slab
+
+
+def test_resting_turn_keeps_a_stable_file_orientation_and_levels_a_slight_tilt() -> None:
+    upright = resting_turn(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32))
+    assert upright.angle == 0.0 and not upright.toppled
+    assert upright.tip_angle == pytest.approx(np.arctan2(0.03 * np.cos(np.pi / 32), 0.05), abs=1e-9)
+    thick = resting_turn(_slab(0.03))  # 1.5 cm each side of a 4.5 cm high centre of mass: tips at 18 deg
+    assert thick.angle == 0.0 and thick.tip_angle == pytest.approx(np.arctan2(0.015, 0.045))
+    levelled = resting_turn(_slab(0.03, tilt_deg=2.0))
+    assert levelled.angle == pytest.approx(np.radians(2.0)) and not levelled.toppled
+    np.testing.assert_allclose(levelled.R_NF @ [0.0, np.sin(np.radians(2.0)), -np.cos(np.radians(2.0))],
+                               [0.0, 0.0, -1.0], atol=1e-12)
+
+
+def test_resting_turn_lays_a_thin_slab_flat() -> None:
+    """A 6 mm slab standing on its edge would tip over at a 3.8 deg tilt (under `MIN_TIP_ANGLE`): it is
+    laid on a broad face, and so is one tilted 4 deg (its centre of mass beyond the edge); the 18
+    deg-margin 3 cm slab above is not."""
+    turn = resting_turn(_slab(0.006))
+    assert turn.toppled and turn.angle == pytest.approx(np.pi / 2)
+    assert resting_turn(_slab(0.006, tilt_deg=4.0)).angle == pytest.approx(np.radians(94.0))
+    assert turn.tip_angle >= MIN_TIP_ANGLE
+    np.testing.assert_allclose(np.abs(turn.R_NF @ [0.0, 1.0, 0.0]), [0.0, 0.0, 1.0], atol=1e-12)
+
+
+def test_import_sets_a_toppling_mesh_down_on_a_face_it_rests_on(tmp_path: Path) -> None:
+    path = tmp_path / "slab.stl"
+    _slab(0.006).export(path)
+    model = load_user_mesh(path)
+    assert model.resting.toppled and "tips over" in model.resting.summary()
+    np.testing.assert_allclose(np.sort(model.extents), [0.006, 0.09, 0.12], atol=1e-9)
+    assert model.extents[2] == pytest.approx(0.006)  # lying on a broad face
+    assert np.linalg.norm(model.mesh.center_mass) < 1e-12
+    as_given = load_user_mesh(path, rest=False)
+    assert as_given.resting is None and as_given.extents[2] == pytest.approx(0.09)
+    assert model.scaled(2.0).resting is model.resting
 
 
 def test_import_concatenates_a_multi_mesh_scene(tmp_path: Path) -> None:

@@ -87,6 +87,20 @@ def test_an_imported_non_convex_mesh_rests_on_the_table(tmp_path: Path, contact:
     assert np.ptp(frame_z) <= TOLERANCE
 
 
+def test_an_imported_slab_standing_on_its_edge_is_set_down_flat_and_rests(tmp_path: Path) -> None:
+    """A 6 mm slab 9 cm tall, tilted 4 deg on its edge: as the file has it (``rest=False``), its centre of
+    mass is beyond the edge and it falls flat within 0.5 s (measured: its frame 4.2 cm lower), after the
+    cameras saw it standing; the importer lays it on a broad face (`resting_face`), where it rests."""
+    path = tmp_path / "slab.stl"
+    slab = trimesh.creation.box(extents=[0.12, 0.006, 0.09])
+    slab.apply_transform(trimesh.transformations.rotation_matrix(np.radians(4.0), [1.0, 0.0, 0.0]))
+    slab.export(path)
+    lowest, frame_z, top_z = _settle(str(path), "point")
+    assert np.all(np.abs(lowest - top_z) <= TOLERANCE)
+    assert np.ptp(frame_z) <= TOLERANCE
+    assert frame_z[-1] - top_z == pytest.approx(0.003, abs=TOLERANCE)
+
+
 def test_categories_cover_the_registry() -> None:
     assert {e.category for e in list_objects()} == {name.split("_")[0] for name in CATEGORY_OBJECTS}
 

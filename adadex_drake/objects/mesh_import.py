@@ -1,8 +1,11 @@
 """Imports a user's mesh file (.obj, .stl, .ply) as an `ObjectModel`, repairing what can be repaired.
 
-The file's axes are kept (its +z becomes "up" on the table) and its units are taken as metres times
-``scale``; the mesh is then re-centred so the object frame O's origin is its centre of mass. A file
-holding several meshes (a scene) is concatenated into one body.
+The file's +z is taken as "up" and its units as metres times ``scale``; the mesh is then set down on
+the table as the file has it and turned onto the hull face it comes to rest on (`resting_face`: a
+slab on its edge or a scan on a corner falls over before the hand arrives, so the cameras would see a
+pose that does not last; a file that stands as given is only levelled onto its bottom face, usually by
+0 deg), and re-centred so the object frame O's origin is its centre of mass. ``rest=False`` keeps the
+file's axes. A file holding several meshes (a scene) is concatenated into one body.
 
 Repairs (`mesh_repair.repair_mesh`, what scans arrive with): weld duplicate vertices, drop degenerate
 and duplicate faces, make the winding consistent and outward, fill small holes, and close the rest and
@@ -24,6 +27,7 @@ import trimesh
 from adadex_drake.errors import AdadexError
 from adadex_drake.objects.mesh_repair import MeshRepairError, repair_mesh
 from adadex_drake.objects.object_model import DEFAULT_FRICTION, DEFAULT_MAX_COLLISION_FACES, ObjectModel
+from adadex_drake.objects.resting_face import resting_turn
 
 SUPPORTED_EXTENSIONS: tuple[str, ...] = (".obj", ".stl", ".ply")
 
@@ -57,6 +61,7 @@ def load_user_mesh(
     name: str | None = None,
     max_collision_faces: int = DEFAULT_MAX_COLLISION_FACES,
     friction: float = DEFAULT_FRICTION,
+    rest: bool = True,
 ) -> ObjectModel:
     """Loads, repairs and validates a mesh file; returns a ``split="user"`` `ObjectModel`.
 
@@ -69,6 +74,8 @@ def load_user_mesh(
         name: Model name; default the file stem with unsafe characters replaced by ``_``.
         max_collision_faces: Face bound stored for `ObjectModel.write_drake_model`.
         friction: Coulomb friction coefficient.
+        rest: Turn the mesh onto the hull face it rests on (`resting_face.resting_turn`; recorded in
+            `ObjectModel.resting`); False keeps the file's axes.
 
     Raises:
         MeshImportError: missing or unreadable file, unsupported extension, no faces, non-finite
@@ -101,6 +108,10 @@ def load_user_mesh(
     volume = float(mesh.volume)
     if not volume > 0:
         raise MeshImportError(path, f"the repaired mesh encloses no volume ({volume:.3g} m^3)")
+    turn = resting_turn(mesh) if rest else None
+    if turn is not None:
+        mesh = mesh.copy()
+        mesh.apply_transform(np.block([[turn.R_NF, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
     model = ObjectModel.from_mesh(
         mesh,
         name=name if name is not None else _safe_name(path.stem),
@@ -112,7 +123,7 @@ def load_user_mesh(
         seed=0,
         max_collision_faces=max_collision_faces,
     )
-    return dataclasses.replace(model, repair=repair)
+    return dataclasses.replace(model, repair=repair, resting=turn)
 
 
 def _read_mesh(path: Path) -> trimesh.Trimesh:

@@ -15,6 +15,7 @@ Objects come from `adadex_drake.objects.procedural` (seeded categories), from
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,7 @@ import trimesh
 
 from adadex_drake.objects.drake_export import CollisionMode, write_drake_model
 from adadex_drake.objects.mesh_repair import MeshRepair
+from adadex_drake.objects.resting_face import RestingTurn
 
 TRAIN_EXTRA_SPLIT = "train_extra"
 """Split of the registry's training-only objects (`registry.list_training_extras`; not an evaluation split)."""
@@ -74,6 +76,9 @@ class ObjectModel:
         max_collision_faces: Default face bound for `write_drake_model`'s decimated collision mesh.
         repair: For imported meshes, what the importer repaired and how far it moved the surface
             (`mesh_repair.MeshRepair`); None for the procedural objects.
+        resting: For imported meshes, how the importer turned the file's orientation onto the hull face
+            the object rests on (`resting_face.RestingTurn`); None for the procedural objects and for
+            meshes imported with their axes kept.
 
     Equality is identity (``eq=False``): the fields hold arrays, so value comparison is not meaningful.
     """
@@ -89,6 +94,7 @@ class ObjectModel:
     seed: int = 0
     max_collision_faces: int = DEFAULT_MAX_COLLISION_FACES
     repair: MeshRepair | None = None
+    resting: RestingTurn | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME_PATTERN.match(self.name):
@@ -185,18 +191,8 @@ class ObjectModel:
             return self
         mesh = self.mesh.copy()
         mesh.apply_scale(factor)
-        return ObjectModel(
-            name=self.name,
-            category=self.category,
-            split=self.split,
-            mesh=mesh,
-            mass=self.mass * factor**3,
-            inertia=self.inertia * factor**5,
-            rgb=self.rgb,
-            friction=self.friction,
-            seed=self.seed,
-            max_collision_faces=self.max_collision_faces,
-        )
+        # What the importer did (repair, resting turn) stays true of the scaled copy.
+        return dataclasses.replace(self, mesh=mesh, mass=self.mass * factor**3, inertia=self.inertia * factor**5)
 
     # ----------------------------------------------------------------------------------------------
     # Derived quantities
