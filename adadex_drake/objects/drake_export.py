@@ -238,6 +238,9 @@ def content_hash(
     if collision == "convex_decomposition":
         add("coacd", repr(sorted(asdict(decomposition).items())).encode())
         add("coacd_version", _version("coacd").encode())
+        frame = _decomposition_frame(model)
+        if frame is not None:  # only imported meshes turned to rest: the registry's hashes are unchanged
+            add("decomposition_frame", np.ascontiguousarray(frame, dtype="<f8").tobytes())
     return h.hexdigest()
 
 
@@ -365,7 +368,27 @@ def _collision_meshes(
         return [decimate_watertight(model.mesh, max_faces)[0]]
     if collision == "convex_hull":
         return [convex_hull(model.mesh, max_faces)]
-    return convex_decomposition(model.mesh, decomposition)
+    R_NF = _decomposition_frame(model)
+    if R_NF is None:
+        return convex_decomposition(model.mesh, decomposition)
+    # CoACD cuts along the axes of the frame it is given. An imported mesh turned onto its resting face
+    # (`ObjectModel.resting`) is decomposed in its file's axes, where a scan's flat faces usually lie, and
+    # the pieces are turned back: the same pieces as before the turn. (Decomposed turned, a pybullet_data
+    # block turned 11 deg ran for more than 15 minutes.)
+    def turned(mesh: trimesh.Trimesh, R: np.ndarray) -> trimesh.Trimesh:
+        out = mesh.copy()
+        out.apply_transform(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+        return out
+
+    pieces = [turned(p, R_NF) for p in convex_decomposition(turned(model.mesh, R_NF.T), decomposition)]
+    pieces.sort(key=lambda p: tuple(np.round(p.center_mass, 9)))
+    return pieces
+
+
+def _decomposition_frame(model) -> np.ndarray | None:
+    """R_NF of an imported mesh the importer turned to rest (the frame to decompose it in), else None."""
+    turn = getattr(model, "resting", None)
+    return None if turn is None or turn.angle == 0.0 else np.asarray(turn.R_NF, dtype=float)
 
 
 def _is_closed_solid(mesh: trimesh.Trimesh) -> bool:
