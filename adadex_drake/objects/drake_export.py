@@ -373,14 +373,18 @@ def _collision_meshes(
         return convex_decomposition(model.mesh, decomposition)
     # CoACD cuts along the axes of the frame it is given. An imported mesh turned onto its resting face
     # (`ObjectModel.resting`) is decomposed in its file's axes, where a scan's flat faces usually lie, and
-    # the pieces are turned back: the same pieces as before the turn. (Decomposed turned, a pybullet_data
-    # block turned 11 deg ran for more than 15 minutes.)
+    # the pieces are turned back. (Decomposed turned, a pybullet_data block turned 11 deg ran for more than
+    # 15 minutes.) The turned-back vertices are rounded to 1 nm: CoACD is sensitive to round-off, and on
+    # another block the exact turn back (1e-17 m from the file's vertices) ran for minutes where the
+    # file's own took 2 s; rounded, 1.8 s.
     def turned(mesh: trimesh.Trimesh, R: np.ndarray) -> trimesh.Trimesh:
         out = mesh.copy()
         out.apply_transform(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
         return out
 
-    pieces = [turned(p, R_NF) for p in convex_decomposition(turned(model.mesh, R_NF.T), decomposition)]
+    in_file_axes = turned(model.mesh, R_NF.T)
+    in_file_axes = trimesh.Trimesh(np.round(in_file_axes.vertices, 9), in_file_axes.faces, process=False)
+    pieces = [turned(p, R_NF) for p in convex_decomposition(in_file_axes, decomposition)]
     pieces.sort(key=lambda p: tuple(np.round(p.center_mass, 9)))
     return pieces
 
