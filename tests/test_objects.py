@@ -606,6 +606,16 @@ def test_a_coacd_crash_is_recorded_so_the_next_build_does_not_rerun_it(
         model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
 
 
+def test_a_coacd_child_stopped_from_outside_is_not_recorded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A SIGTERM (a user's kill, a job's stop) says nothing about the mesh: the next build runs CoACD again."""
+    model = get_object("torus_00")
+    monkeypatch.setattr(drake_export, "COACD_CHILD_COMMAND",
+                        (sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGTERM)"))
+    with pytest.raises(drake_export.ConvexDecompositionError, match="killed by signal 15") as raised:
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+    assert not raised.value.deterministic and not list(tmp_path.glob("*.failed"))
+
+
 def test_simulate_lists_the_splits_then_the_training_extras(capsys: pytest.CaptureFixture) -> None:
     from adadex_drake.simulate import main
 

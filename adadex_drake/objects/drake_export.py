@@ -300,14 +300,18 @@ def snapped_hull(vertices: np.ndarray, grid: float = _HULL_GRID) -> trimesh.Trim
 class ConvexDecompositionError(AdadexError, RuntimeError):
     """CoACD failed or crashed on a mesh (it runs in a child process, so a crash is only this error).
 
-    deterministic: False when the child was killed from outside (SIGKILL: the OOM killer, a user), which a
-    retry may survive; `write_drake_model` records only deterministic failures.
+    deterministic: False when the child was killed from outside (SIGKILL, SIGTERM, SIGINT, SIGHUP: the OOM
+      killer, a user), which a retry may survive; `write_drake_model` records only deterministic failures.
     """
 
     def __init__(self, message: str, *, deterministic: bool = True):
         super().__init__(message)
         self.deterministic = deterministic
 
+
+# Signals that mean the child was stopped from outside (the OOM killer, a user's kill or Ctrl-C), not that
+# CoACD crashed on this mesh: such a failure is not recorded, so the next build retries.
+_KILLED_FROM_OUTSIDE = frozenset({signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP})
 
 #: The command that runs `adadex_drake.objects.coacd_child` (a module attribute so tests can replace it).
 COACD_CHILD_COMMAND = (sys.executable, "-m", "adadex_drake.objects.coacd_child")
@@ -345,7 +349,7 @@ def convex_decomposition(
             detail = proc.stderr.strip().splitlines()[-1:] if proc.stderr else []
             raise ConvexDecompositionError(
                 f"CoACD {how} on a {len(mesh.faces)}-face mesh{': ' + detail[0] if detail else ''}",
-                deterministic=proc.returncode != -signal.SIGKILL)
+                deterministic=-proc.returncode not in _KILLED_FROM_OUTSIDE)
         with np.load(target) as out:
             parts = [out[f"piece_{i}"] for i in range(len(out.files))]
     pieces = []
