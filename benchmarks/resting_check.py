@@ -53,7 +53,7 @@ def main(argv=None) -> int:
         registry.load_user_mesh = functools.partial(load_user_mesh, rest=False)
     print(f"{'object':28s} {'drop mm':>8s} {'turn deg':>8s} {'wall s':>6s}  ({args.contact}, {args.seconds:g} s, "
           f"{'file axes' if args.as_given else 'set down on a resting face'})")
-    moved = 0
+    moved = simulated = 0
     specs = _specs(args.objects)
     for spec in specs:
         try:
@@ -75,8 +75,9 @@ def main(argv=None) -> int:
         drop = 1000 * (X_WO0.translation()[2] - 5e-4 - X_WO.translation()[2])
         turn = np.degrees(X_WO0.rotation().inverse().multiply(X_WO.rotation()).ToAngleAxis().angle())
         moved += turn > 10.0
+        simulated += 1
         print(f"{Path(spec).stem:28s} {drop:8.2f} {turn:8.1f} {time.perf_counter() - t0:6.1f}", flush=True)
-    print(f"{moved} of {len(specs)} turned more than 10 deg")
+    print(f"{moved} of {simulated} turned more than 10 deg")
     return 0
 
 
