@@ -606,6 +606,25 @@ def test_a_coacd_crash_is_recorded_so_the_next_build_does_not_rerun_it(
         model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
 
 
+def test_a_turned_mesh_is_decomposed_into_pieces_in_its_resting_frame(tmp_path: Path) -> None:
+    """CoACD runs in the file's axes; the pieces come back turned with the mesh (the object frame O)."""
+    pytest.importorskip("coacd")
+    upright = trimesh.creation.box(extents=[0.02, 0.03, 0.08],
+                                   transform=trimesh.transformations.translation_matrix([0.03, 0.0, 0.045]))
+    ell = trimesh.boolean.union([trimesh.creation.box(extents=[0.08, 0.03, 0.02]), upright])  # an L, 8 x 9.5 cm
+    ell.apply_transform(trimesh.transformations.rotation_matrix(np.radians(60.0), [1.0, 0.0, 0.0]))
+    path = tmp_path / "ell.stl"
+    ell.export(path)
+    model = load_user_mesh(path)
+    assert model.resting.angle > np.radians(20.0)
+    pieces = drake_export._collision_meshes(model, "convex_decomposition", 800, drake_export.DEFAULT_DECOMPOSITION)
+    vertices = np.concatenate([p.vertices for p in pieces])
+    lo, hi = model.mesh.bounds
+    assert np.all(vertices >= lo - 2e-3) and np.all(vertices <= hi + 2e-3)
+    assert vertices[:, 2].min() == pytest.approx(lo[2], abs=1e-3)  # the pieces stand where the mesh does
+    assert sum(p.volume for p in pieces) == pytest.approx(model.volume, rel=0.15)
+
+
 def test_a_coacd_child_stopped_from_outside_is_not_recorded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A SIGTERM (a user's kill, a job's stop) says nothing about the mesh: the next build runs CoACD again."""
     model = get_object("torus_00")
