@@ -399,7 +399,12 @@ def test_import_sets_a_toppling_mesh_down_on_a_face_it_rests_on(tmp_path: Path) 
     assert np.linalg.norm(model.mesh.center_mass) < 1e-12
     as_given = load_user_mesh(path, rest=False)
     assert as_given.resting is None and as_given.extents[2] == pytest.approx(0.09)
-    assert model.scaled(2.0).resting is model.resting
+    doubled = model.scaled(2.0)
+    np.testing.assert_array_equal(doubled.resting.R_NF, model.resting.R_NF)
+    np.testing.assert_allclose(doubled.resting.mesh_F.extents, 2 * model.resting.mesh_F.extents, rtol=1e-12)
+    # The mesh the decomposition runs on is the file's own, centred: the model's mesh turned back.
+    np.testing.assert_allclose(model.resting.mesh_F.vertices @ model.resting.R_NF.T, model.mesh.vertices,
+                               atol=1e-12)
 
 
 def test_import_concatenates_a_multi_mesh_scene(tmp_path: Path) -> None:

@@ -238,9 +238,10 @@ def content_hash(
     if collision == "convex_decomposition":
         add("coacd", repr(sorted(asdict(decomposition).items())).encode())
         add("coacd_version", _version("coacd").encode())
-        frame = _decomposition_frame(model)
-        if frame is not None:  # only imported meshes turned to rest: the registry's hashes are unchanged
-            add("decomposition_frame", np.ascontiguousarray(frame, dtype="<f8").tobytes())
+        turn = _resting_turn(model)
+        if turn is not None:  # only imported meshes turned to rest: the registry's hashes are unchanged
+            add("decomposition_frame", np.ascontiguousarray(turn.R_NF, dtype="<f8").tobytes())
+            add("decomposed_vertices", np.ascontiguousarray(turn.mesh_F.vertices, dtype="<f8").tobytes())
     return h.hexdigest()
 
 
@@ -372,31 +373,29 @@ def _collision_meshes(
         return [decimate_watertight(model.mesh, max_faces)[0]]
     if collision == "convex_hull":
         return [convex_hull(model.mesh, max_faces)]
-    R_NF = _decomposition_frame(model)
-    if R_NF is None:
+    turn = _resting_turn(model)
+    if turn is None:
         return convex_decomposition(model.mesh, decomposition)
-    # CoACD cuts along the axes of the frame it is given. An imported mesh turned onto its resting face
-    # (`ObjectModel.resting`) is decomposed in its file's axes, where a scan's flat faces usually lie, and
-    # the pieces are turned back. (Decomposed turned, a pybullet_data block turned 11 deg ran for more than
-    # 15 minutes.) The turned-back vertices are rounded to 1 nm: CoACD is sensitive to round-off, and on
-    # another block the exact turn back (1e-17 m from the file's vertices) ran for minutes where the
-    # file's own took 2 s; rounded, 1.8 s.
-    def turned(mesh: trimesh.Trimesh, R: np.ndarray) -> trimesh.Trimesh:
-        out = mesh.copy()
-        out.apply_transform(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
-        return out
-
-    in_file_axes = turned(model.mesh, R_NF.T)
-    in_file_axes = trimesh.Trimesh(np.round(in_file_axes.vertices, 9), in_file_axes.faces, process=False)
-    pieces = [turned(p, R_NF) for p in convex_decomposition(in_file_axes, decomposition)]
+    # CoACD cuts along the axes of the frame it is given, and its result and run time change with any
+    # perturbation of its input: an imported mesh turned onto its resting face (`ObjectModel.resting`) is
+    # decomposed as the file's own mesh (`RestingTurn.mesh_F`, bit for bit what was decomposed before the
+    # importer turned meshes) and the pieces are turned with it. Measured: a pybullet_data block decomposed
+    # turned (11 deg) ran for more than 15 minutes; another, turned back and rounded to 1 nm, for more than
+    # 5 minutes where the file's own mesh took 6.5 s.
+    R = np.block([[turn.R_NF, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    pieces = []
+    for piece in convex_decomposition(turn.mesh_F, decomposition):
+        piece = piece.copy()
+        piece.apply_transform(R)
+        pieces.append(piece)
     pieces.sort(key=lambda p: tuple(np.round(p.center_mass, 9)))
     return pieces
 
 
-def _decomposition_frame(model) -> np.ndarray | None:
-    """R_NF of an imported mesh the importer turned to rest (the frame to decompose it in), else None."""
+def _resting_turn(model):
+    """The `RestingTurn` of an imported mesh the importer turned to rest, else None (not turned)."""
     turn = getattr(model, "resting", None)
-    return None if turn is None or turn.angle == 0.0 else np.asarray(turn.R_NF, dtype=float)
+    return None if turn is None or turn.angle == 0.0 else turn
 
 
 def _is_closed_solid(mesh: trimesh.Trimesh) -> bool:

@@ -192,7 +192,9 @@ class ObjectModel:
         mesh = self.mesh.copy()
         mesh.apply_scale(factor)
         # What the importer did (repair, resting turn) stays true of the scaled copy.
-        return dataclasses.replace(self, mesh=mesh, mass=self.mass * factor**3, inertia=self.inertia * factor**5)
+        resting = None if self.resting is None else self.resting.scaled(factor)
+        return dataclasses.replace(self, mesh=mesh, mass=self.mass * factor**3, inertia=self.inertia * factor**5,
+                                   resting=resting)
 
     # ----------------------------------------------------------------------------------------------
     # Derived quantities

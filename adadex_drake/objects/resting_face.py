@@ -38,12 +38,24 @@ class RestingTurn:
     angle: rad, the rotation's angle (0 when the file's bottom face is already flat down and a rest).
     topples: how many hull edges it rolled over from the face it was set down on (0: that face is a rest).
     tip_angle: rad, the tilt that tips the solid over the nearest edge of the face it rests on.
+    mesh_F: the solid in the file's axes, re-centred at its centre of mass (metres), bit for bit what the
+      importer made of the file before it turned it: `R_NF` turns it into the object's mesh (to round-off).
+      The convex decomposition runs on it, since CoACD's result and run time change with any perturbation
+      of its input (`drake_export`).
     """
 
     R_NF: np.ndarray
     angle: float
     topples: int
     tip_angle: float
+    mesh_F: trimesh.Trimesh
+
+    def scaled(self, factor: float) -> RestingTurn:
+        """The same turn of the solid scaled by ``factor`` about its centre of mass."""
+        mesh_F = self.mesh_F.copy()
+        mesh_F.apply_scale(float(factor))
+        return RestingTurn(R_NF=self.R_NF, angle=self.angle, topples=self.topples, tip_angle=self.tip_angle,
+                           mesh_F=mesh_F)
 
     @property
     def toppled(self) -> bool:
@@ -114,7 +126,9 @@ def resting_turn(mesh: trimesh.Trimesh, min_tip_angle: float = MIN_TIP_ANGLE) ->
         topples += 1
     R_NF = _rotation_taking(normals[face], np.array([0.0, 0.0, -1.0]))
     angle = float(np.arccos(np.clip((np.trace(R_NF) - 1.0) / 2.0, -1.0, 1.0)))
-    return RestingTurn(R_NF=R_NF, angle=angle, topples=topples, tip_angle=tip)
+    mesh_F = mesh.copy()
+    mesh_F.apply_translation(-np.asarray(mesh_F.center_mass))  # as `ObjectModel.from_mesh` centres a mesh
+    return RestingTurn(R_NF=R_NF, angle=angle, topples=topples, tip_angle=tip, mesh_F=mesh_F)
 
 
 def _rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
