@@ -30,7 +30,7 @@ MIN_TIP_ANGLE = np.radians(5.0)
 """rad: a face is a rest when tilting the solid this far about any of its edges does not tip it over."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RestingTurn:
     """How a solid was turned to rest on a stable face.
 
@@ -42,6 +42,8 @@ class RestingTurn:
       importer made of the file before it turned it: `R_NF` turns it into the object's mesh (to round-off).
       The convex decomposition runs on it, since CoACD's result and run time change with any perturbation
       of its input (`drake_export`).
+
+    Equality is identity (``eq=False``): the fields hold arrays and a mesh.
     """
 
     R_NF: np.ndarray
