@@ -630,6 +630,16 @@ def test_a_turned_mesh_is_decomposed_into_pieces_in_its_resting_frame(tmp_path: 
     assert sum(p.volume for p in pieces) == pytest.approx(model.volume, rel=0.15)
 
 
+def test_a_coacd_run_past_its_time_limit_is_recorded_and_the_child_stopped(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = get_object("torus_00")
+    monkeypatch.setattr(drake_export, "COACD_CHILD_COMMAND", (sys.executable, "-c", "import time; time.sleep(60)"))
+    monkeypatch.setattr(drake_export, "COACD_TIME_LIMIT_S", 0.5)
+    with pytest.raises(drake_export.ConvexDecompositionError, match="ran past its 0.5 s limit") as raised:
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+    assert raised.value.deterministic and len(list(tmp_path.glob("*.failed"))) == 1
+
+
 def test_a_coacd_child_stopped_from_outside_is_not_recorded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A SIGTERM (a user's kill, a job's stop) says nothing about the mesh: the next build runs CoACD again."""
     model = get_object("torus_00")

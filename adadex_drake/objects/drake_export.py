@@ -314,6 +314,12 @@ class ConvexDecompositionError(AdadexError, RuntimeError):
 # CoACD crashed on this mesh: such a failure is not recorded, so the next build retries.
 _KILLED_FROM_OUTSIDE = frozenset({signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP})
 
+#: s, the wall time CoACD may take on one mesh. Most take 1-30 s; some pybullet_data meshes run for tens
+#: of minutes (random 241: more than 6 minutes, still running), which would stall every build of the
+#: object. Past the limit the decomposition fails (recorded, like a crash) and the station uses the hull.
+#: Not part of the export hash: a time limit does not change the pieces of a decomposition that finishes.
+COACD_TIME_LIMIT_S = 300.0
+
 #: The command that runs `adadex_drake.objects.coacd_child` (a module attribute so tests can replace it).
 COACD_CHILD_COMMAND = (sys.executable, "-m", "adadex_drake.objects.coacd_child")
 
@@ -344,7 +350,12 @@ def convex_decomposition(
                  max_convex_hull=settings.max_convex_hull, resolution=settings.resolution,
                  preprocess_mode=settings.preprocess_mode, mcts_iterations=settings.mcts_iterations,
                  mcts_max_depth=settings.mcts_max_depth, max_ch_vertex=settings.max_ch_vertex, seed=settings.seed)
-        proc = subprocess.run([*COACD_CHILD_COMMAND, str(source), str(target)], capture_output=True, text=True)
+        try:
+            proc = subprocess.run([*COACD_CHILD_COMMAND, str(source), str(target)], capture_output=True, text=True,
+                                  timeout=COACD_TIME_LIMIT_S)
+        except subprocess.TimeoutExpired as err:  # run() has killed the child
+            raise ConvexDecompositionError(
+                f"CoACD ran past its {COACD_TIME_LIMIT_S:g} s limit on a {len(mesh.faces)}-face mesh") from err
         if proc.returncode != 0 or not target.is_file():
             how = f"was killed by signal {-proc.returncode}" if proc.returncode < 0 else f"exited {proc.returncode}"
             detail = proc.stderr.strip().splitlines()[-1:] if proc.stderr else []
