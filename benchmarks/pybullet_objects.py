@@ -10,8 +10,9 @@ Takes the single objects (duck, teddy, lego brick, mug, soccer ball) and N of th
 `OUT/scales.json` (file name -> scale) beside the copies. `evaluate --objects` takes one `--scale` for all
 files, so `--bake` writes each mesh already scaled to metres instead (then no scales.json is needed).
 
-The reported real-mesh table (docs/results/pb_v9) uses `--random 7 --bake` (the singles and random 000-006);
-a development folder disjoint from it: `--start 100 --random 20 --no-singles --bake`.
+The real-mesh tables: docs/results/pb_v10 uses `--random 7 --bake` (the singles and random 000-006), the
+held-out pbheld_v10 / pbheld2_v10 `--start 200` / `--start 240 --random 40 --no-singles --bake`; the
+development folder, disjoint from them all: `--start 100 --random 20 --no-singles --bake`.
 """
 
 import argparse
@@ -52,8 +53,8 @@ def main(argv=None) -> int:
             print("pybullet_data not found: pip install pybullet, or pass --root", file=sys.stderr)
             return 2
         root = Path(pybullet_data.getDataPath())
-    if not 0 <= args.start and args.start + args.random <= 1000:
-        p.error("random_urdfs holds 000..999: --start + --random must be <= 1000")
+    if not (0 <= args.start and 0 <= args.random and args.start + args.random <= 1000):
+        p.error("random_urdfs holds 000..999: --start and --random must be >= 0, their sum <= 1000")
     singles = [] if args.no_singles else [root / u for u in SINGLE_OBJECTS]
     urdfs = singles + [root / "random_urdfs" / f"{i:03d}" / f"{i:03d}.urdf"
                        for i in range(args.start, args.start + args.random)]

@@ -18,19 +18,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _specs(arguments: list[str]) -> list[str]:
-    from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS
-
-    out = []
-    for a in arguments:
-        p = Path(a).expanduser()
-        if p.is_dir():
-            out += sorted(str(f) for f in p.iterdir() if f.suffix.lower() in SUPPORTED_EXTENSIONS)
-        else:
-            out.append(a)
-    return out
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("objects", nargs="+")
@@ -46,6 +33,7 @@ def main(argv=None) -> int:
     from adadex_drake.config.scenario import Scenario
     from adadex_drake.diagrams.station import MakeGraspStation
     from adadex_drake.errors import AdadexError
+    from adadex_drake.eval.protocol import resolve_objects
     from adadex_drake.hand.state import HandState
     from adadex_drake.objects.mesh_import import load_user_mesh
 
@@ -53,8 +41,11 @@ def main(argv=None) -> int:
         registry.load_user_mesh = functools.partial(load_user_mesh, rest=False)
     print(f"{'object':28s} {'drop mm':>8s} {'turn deg':>8s} {'wall s':>6s}  ({args.contact}, {args.seconds:g} s, "
           f"{'file axes' if args.as_given else 'set down on a resting face'})")
+    skipped: list[dict] = []  # mesh files that cannot be imported: listed with their reasons, the rest run
+    specs = [o.spec for o in resolve_objects("all", ",".join(args.objects), skipped=skipped)]
+    for s in skipped:
+        print(f"{Path(s['file']).stem:28s} skipped: {s['reason']}")
     moved = simulated = 0
-    specs = _specs(args.objects)
     for spec in specs:
         try:
             station = MakeGraspStation(Scenario(object=spec, contact=args.contact).validate())

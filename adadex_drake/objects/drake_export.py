@@ -393,12 +393,7 @@ def _collision_meshes(
     # importer turned meshes) and the pieces are turned with it. Measured: a pybullet_data block decomposed
     # turned (11 deg) ran for more than 15 minutes; another, turned back and rounded to 1 nm, for more than
     # 5 minutes where the file's own mesh took 6.5 s.
-    R = np.block([[turn.R_NF, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
-    pieces = []
-    for piece in convex_decomposition(turn.mesh_F, decomposition):
-        piece = piece.copy()
-        piece.apply_transform(R)
-        pieces.append(piece)
+    pieces = [turn.turn(piece) for piece in convex_decomposition(turn.mesh_F, decomposition)]
     pieces.sort(key=lambda p: tuple(np.round(p.center_mass, 9)))
     return pieces
 

@@ -110,8 +110,7 @@ def load_user_mesh(
         raise MeshImportError(path, f"the repaired mesh encloses no volume ({volume:.3g} m^3)")
     turn = resting_turn(mesh) if rest else None
     if turn is not None:
-        mesh = mesh.copy()
-        mesh.apply_transform(np.block([[turn.R_NF, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+        mesh = turn.turn(mesh)
     model = ObjectModel.from_mesh(
         mesh,
         name=name if name is not None else _safe_name(path.stem),

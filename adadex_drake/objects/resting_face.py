@@ -59,6 +59,14 @@ class RestingTurn:
         return RestingTurn(R_NF=self.R_NF, angle=self.angle, topples=self.topples, tip_angle=self.tip_angle,
                            mesh_F=mesh_F)
 
+    def turn(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+        """A copy of ``mesh`` (in the file frame F, about its origin) turned by `R_NF` into N."""
+        X_NF = np.eye(4)
+        X_NF[:3, :3] = self.R_NF
+        out = mesh.copy()
+        out.apply_transform(X_NF)
+        return out
+
     @property
     def toppled(self) -> bool:
         """True when the file's orientation is not a rest (the solid rolls onto another face)."""
