@@ -20,26 +20,15 @@ from adadex_drake.data.collector import load_collect_config, plan_tasks, provena
 from adadex_drake.data.pairs import METRICS, PAIR_KINDS, PAPER_PAIRING, PairingRule, write_pairs
 from adadex_drake.data.stats import format_stats, write_report
 from adadex_drake.data.store import AttemptStore, shard_name
-from adadex_drake.objects.registry import (
-    SPLITS,
-    TRAIN_EXTRA_SPLIT,
-    UnknownObjectError,
-    get_object,
-    list_objects,
-    list_training_extras,
-)
+from adadex_drake.errors import AdadexError
+from adadex_drake.objects.registry import SPLITS, TRAIN_EXTRA_SPLIT
+from adadex_drake.objects.selection import SelectedObject, resolve_objects
 
 
-def _objects(split: str, names: str | None) -> list[str]:
-    if names:
-        out = [n.strip() for n in names.split(",") if n.strip()]
-        for n in out:
-            get_object(n)  # raises UnknownObjectError with the list of names
-        return out
-    if split == TRAIN_EXTRA_SPLIT:
-        return [e.name for e in list_training_extras()]
-    splits = SPLITS if split == "all" else (split,)
-    return [e.name for s in splits for e in list_objects(s)]
+def _objects(split: str, names: str | None, skipped: list | None = None) -> list[SelectedObject]:
+    """The objects of `split`, or of `names`: registry names, mesh files or folders of them
+    (`objects.selection.resolve_objects`)."""
+    return resolve_objects(split, names, skipped=skipped)
 
 
 def _run(argv) -> int:
@@ -48,7 +37,10 @@ def _run(argv) -> int:
     p.add_argument("--split", default="seen", choices=[*SPLITS, "all", TRAIN_EXTRA_SPLIT],
                    help=f"objects to collect on; {TRAIN_EXTRA_SPLIT}: the registry's training-only extras "
                         "(more instances of the training categories, some lying on their side)")
-    p.add_argument("--objects", help="comma-separated registry names (default: every object of --split)")
+    p.add_argument("--objects", help="comma-separated registry names, mesh files (.obj/.stl/.ply) or folders of "
+                                     "them: your own objects (default: every object of --split)")
+    p.add_argument("--strict", action="store_true",
+                   help="stop on a mesh file that cannot be imported (default: skip it and say why)")
     p.add_argument("--attempts-per-object", type=int, default=200)
     p.add_argument("--out", required=True, help="store directory (created, or resumed if it exists)")
     p.add_argument("--workers", type=int, default=2)
@@ -60,10 +52,13 @@ def _run(argv) -> int:
     args = p.parse_args(argv)
     if args.attempts_per_object < 1:
         p.error("--attempts-per-object must be >= 1")
+    skipped = None if args.strict else []
     try:
-        objects = _objects(args.split, args.objects)
-    except UnknownObjectError as e:
+        objects = _objects(args.split, args.objects, skipped)
+    except (AdadexError, KeyError, ValueError) as e:
         p.error(str(e))
+    for s in skipped or []:
+        print(f"skipped {s['file']}: {s['reason']}", file=sys.stderr)
     scenario = load_scenario(filename=args.scenario) if args.scenario else load_scenario()
     scenario.contact = args.contact
     config = load_collect_config(filename=args.config)

@@ -151,12 +151,12 @@ def _run(argv) -> int:
         has_error,
         merged_config,
         plan_trials,
-        resolve_objects,
         run_trials,
     )
     from adadex_drake.eval.report import write_report
     from adadex_drake.objects import MeshImportError
     from adadex_drake.objects.registry import UnknownObjectError
+    from adadex_drake.objects.selection import resolve_objects
 
     def fail(msg: str) -> int:
         print(f"python -m adadex_drake.evaluate: error: {msg}", file=sys.stderr)

@@ -33,9 +33,9 @@ def main(argv=None) -> int:
     from adadex_drake.config.scenario import Scenario
     from adadex_drake.diagrams.station import MakeGraspStation
     from adadex_drake.errors import AdadexError
-    from adadex_drake.eval.protocol import resolve_objects
     from adadex_drake.hand.state import HandState
     from adadex_drake.objects.mesh_import import load_user_mesh
+    from adadex_drake.objects.selection import resolve_objects
 
     if args.as_given:  # the registry's resolver imports mesh files through this name
         registry.load_user_mesh = functools.partial(load_user_mesh, rest=False)

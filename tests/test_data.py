@@ -347,8 +347,36 @@ def test_collect_plans_the_training_extras_only_with_their_split():
     from adadex_drake.collect import _objects
     from adadex_drake.objects import TRAIN_EXTRA_SPLIT, list_objects, list_training_extras
 
-    extras = _objects(TRAIN_EXTRA_SPLIT, None)
+    extras = [o.key for o in _objects(TRAIN_EXTRA_SPLIT, None)]
     assert extras == [e.name for e in list_training_extras()] and "bottle_x03" in extras
-    everything = _objects("all", None)
+    everything = [o.key for o in _objects("all", None)]
     assert len(everything) == len(list_objects()) and not set(extras) & set(everything)
-    assert _objects("seen", "bottle_x03,box_00") == ["bottle_x03", "box_00"]  # by name, like any object
+    named = _objects("seen", "bottle_x03,box_00")  # by name, like any object
+    assert [(o.key, o.split) for o in named] == [("bottle_x03", TRAIN_EXTRA_SPLIT), ("box_00", "seen")]
+
+
+def test_collect_on_a_folder_of_the_users_meshes(tmp_path):
+    """`collect --objects DIR`: a user's mesh files are collected on like registry objects; the shard is
+    named by the file's stem and records split and category "user" and the file it came from; a file that
+    cannot be imported is skipped with its reason (or stops the command with --strict)."""
+    import trimesh
+
+    from adadex_drake.collect import _objects
+    from adadex_drake.objects import MeshImportError
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.creation.box(extents=(0.05, 0.07, 0.09)).export(meshes / "crate.obj")
+    (meshes / "broken.obj").write_text("v 0 0 0\nf 1 1 1\n")
+    skipped = []
+    objects = _objects("seen", str(meshes), skipped)
+    assert [o.key for o in objects] == ["crate"] and "broken.obj" in skipped[0]["file"]
+    with pytest.raises(MeshImportError):
+        _objects("seen", str(meshes))
+    cfg = CollectConfig(attempts_per_shard=1, heuristic_per_shard=1, synthesis_per_shard=0)
+    store = AttemptStore(tmp_path / "user.zarr", create=True)
+    list(run_tasks(plan_tasks(str(store.path), objects, 1, 0, _scenario(), cfg, provenance(0)), workers=1))
+    rows, meta = store.read_all(fields=["success", "object_cloud"])
+    assert [(m["object"], m["split"], m["category"]) for m in meta] == [("crate", "user", "user")]
+    assert np.all(np.isfinite(rows["object_cloud"]))
+    (name,) = store.shard_names()
+    assert store.read_shard(name)[1]["object_spec"] == str((meshes / "crate.obj").resolve())

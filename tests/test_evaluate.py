@@ -28,17 +28,16 @@ from adadex_drake.eval.baselines import (
 )
 from adadex_drake.eval.methods import METHODS, MethodContext, MethodError, build_method, check_method
 from adadex_drake.eval.protocol import (
-    EvalObject,
     TrialLog,
     TrialTask,
     _scenario_for,
     plan_trials,
-    resolve_objects,
     trial_seed,
 )
 from adadex_drake.eval.report import sign_test_p, summarize, wilson_interval
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
+from adadex_drake.objects.selection import SelectedObject, resolve_objects
 
 torch.set_num_threads(1)
 SPEC = shadow_hand_spec()
@@ -58,7 +57,7 @@ def test_wilson_interval_matches_hand_computed_values():
 
 
 def test_trial_seed_depends_on_object_and_index_not_on_the_method():
-    objs = [EvalObject("box_00", "box_00", "seen", "box"), EvalObject("mug_00", "mug_00", "seen", "mug")]
+    objs = [SelectedObject("box_00", "box_00", "seen", "box"), SelectedObject("mug_00", "mug_00", "seen", "mug")]
     trials = plan_trials(["heuristic", "adadexgrasp", "analytic"], objs, 3, seed=7)
     assert len(trials) == 18
     by = {}

@@ -357,6 +357,10 @@ def test_import_rejects_a_point_cloud_and_a_one_sided_shell(tmp_path: Path) -> N
     trimesh.creation.box((10.0, 8.0, 3.0)).export(str(huge))
     with pytest.raises(MeshImportError, match=r"room.obj.*largest extent is 10 m"):
         load_user_mesh(huge)
+    point = tmp_path / "point.obj"  # one face on one vertex: an error that says so, not a ZeroDivisionError
+    point.write_text("v 0 0 0\nf 1 1 1\n")
+    with pytest.raises(MeshImportError, match=r"point.obj.*degenerate"):
+        load_user_mesh(point)
 
 
 def _slab(thickness: float, tilt_deg: float = 0.0) -> trimesh.Trimesh:
@@ -565,6 +569,17 @@ def test_decimation_falls_back_to_the_full_mesh(tmp_path: Path) -> None:
     with pytest.warns(RuntimeWarning, match="watertight"):
         result, ok = drake_export.decimate_watertight(mesh, 20)
     assert not ok and result is mesh
+
+
+def test_decomposition_pieces_the_grid_collapses_are_dropped() -> None:
+    """A CoACD piece smaller than the 0.2 mm snapping grid collapses to a point or a segment, which qhull
+    cannot hull (a pybullet_data random mesh stopped its station build this way); it is dropped like a
+    sliver, the solid pieces stay."""
+    cube = trimesh.creation.box((0.03, 0.03, 0.03)).vertices
+    speck = np.array([[0.0, 0.0, 0.0], [5e-5, 0.0, 0.0], [0.0, 5e-5, 0.0], [0.0, 0.0, 5e-5]]) + 0.05
+    flat = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0], [0.01, 0.01, 5e-5]]) - 0.05
+    pieces = drake_export.solid_pieces([cube, speck, flat])
+    assert len(pieces) == 1 and pieces[0].volume == pytest.approx(0.03**3, rel=0.05)
 
 
 def test_export_errors_are_clear(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

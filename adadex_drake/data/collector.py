@@ -99,12 +99,16 @@ class ShardTask:
     """Everything a worker needs, as plain data (picklable, YAML for the configs)."""
 
     store: str
-    object_name: str
+    object_name: str  # the object's key: registry name or mesh stem (shard names, seeds, the split by object)
     shard_index: int
     shard_seed: int
     scenario_yaml: str
     config_yaml: str
     provenance: dict
+    object_spec: str = ""  # what the scenario's `object` gets (a mesh file path); "" = object_name
+    object_scale: float = 1.0
+    object_split: str = ""  # "" = the registry entry's
+    object_category: str = ""
 
 
 @dataclass
@@ -166,11 +170,15 @@ def run_shard(task: ShardTask) -> ShardSummary:
     scenario = yaml_load_typed(schema=Scenario, data=task.scenario_yaml)
     cfg = load_collect_config(data=task.config_yaml)
     scenario.sequencer = cfg.sequencer
-    scenario = scenario.for_trial(task.object_name, task.shard_seed)
+    scenario = scenario.for_trial(task.object_spec or task.object_name, task.shard_seed, scale=task.object_scale)
     rng = np.random.default_rng(task.shard_seed)
     executor = AttemptExecutor(scenario)
     obs = executor.observe(rng)
-    entry = get_object(task.object_name)
+    if task.object_split:
+        split, category = task.object_split, task.object_category
+    else:
+        entry = get_object(task.object_name)
+        split, category = entry.split, entry.category
 
     records: list[tuple[AttemptRecord, int, int, int]] = []
     unreachable: list[str] = []
@@ -223,7 +231,8 @@ def run_shard(task: ShardTask) -> ShardSummary:
 
     rows = _rows(records)
     attrs = {
-        "object": task.object_name, "category": entry.category, "split": entry.split,
+        "object": task.object_name, "category": category, "split": split,
+        "object_spec": task.object_spec or task.object_name, "object_scale": task.object_scale,
         "contact": scenario.contact, "shard_index": task.shard_index, "shard_seed": task.shard_seed,
         "num_unreachable": len(unreachable), "unreachable": unreachable,
         "reasons": [r.reason for r, *_ in records], "timelines": [r.timeline for r, *_ in records],
@@ -264,13 +273,26 @@ def _learned_grasps(cfg: CollectConfig, obs, *, seed: int, table_top_z: float) -
 
 
 # ---- many shards ------------------------------------------------------------------------------------
-def plan_tasks(store_path: str, objects: list[str], attempts_per_object: int, seed: int, scenario: Scenario,
+def plan_tasks(store_path: str, objects: list, attempts_per_object: int, seed: int, scenario: Scenario,
                config: CollectConfig, prov: dict) -> list[ShardTask]:
+    """The shards of a collection: `objects` are registry names or `objects.selection.SelectedObject`s (a
+    user's mesh files: `collect --objects DIR`); a shard's seed comes from (seed, object key, shard)."""
     shards = max(1, -(-attempts_per_object // config.attempts_per_shard))
     scenario_yaml = yaml_dump_typed(scenario)
     config_yaml = yaml_dump_typed(config)
-    return [ShardTask(store_path, obj, k, shard_seed(seed, obj, k), scenario_yaml, config_yaml, prov)
-            for k in range(shards) for obj in objects]
+    tasks = []
+    for k in range(shards):
+        for obj in objects:
+            if isinstance(obj, str):
+                tasks.append(ShardTask(store_path, obj, k, shard_seed(seed, obj, k), scenario_yaml, config_yaml,
+                                       prov))
+                continue
+            user = obj.split == "user"
+            tasks.append(ShardTask(store_path, obj.key, k, shard_seed(seed, obj.key, k), scenario_yaml,
+                                   config_yaml, prov, object_spec=obj.spec if user else "",
+                                   object_scale=obj.scale, object_split=obj.split if user else "",
+                                   object_category=obj.category if user else ""))
+    return tasks
 
 
 SHARDS_PER_WORKER = 20

@@ -34,11 +34,12 @@ import numpy as np
 
 from adadex_drake.atomic_io import json_safe, write_text_atomic
 from adadex_drake.eval.methods import MethodContext
+from adadex_drake.objects.selection import SelectedObject
 from adadex_drake.process_pool import one_torch_thread as _worker_init
 from adadex_drake.process_pool import run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 
-__all__ = ["EVAL_SEED_DOMAIN", "EvalObject", "Trial", "TrialLog", "TrialTask", "plan_trials", "resolve_objects",
+__all__ = ["EVAL_SEED_DOMAIN", "Trial", "TrialLog", "TrialTask", "plan_trials",
            "run_trial", "run_trials", "trial_seed"]
 
 #: Mixed into every trial seed so evaluation placements never coincide with the data engine's shards
@@ -52,89 +53,13 @@ def trial_seed(seed: int, object_key: str, trial_index: int) -> int:
     return int(ss.generate_state(2, np.uint32).astype(np.uint64).view(np.uint64)[0] >> np.uint64(1))
 
 
-# ---- objects ----------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class EvalObject:
-    """An object to evaluate on. `key` names it in trial seeds and results (registry name or mesh stem)."""
-
-    key: str
-    spec: str  # what the scenario's `object` gets: a registry name or a mesh file path
-    split: str  # a registry split, or "user" for mesh files
-    category: str
-    scale: float = 1.0
-
-
-def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.0,
-                    skipped: list | None = None) -> list[EvalObject]:
-    """The objects of `split` ("seen", "unseen_objects", "unseen_categories" or "all"), or those of `objects`.
-
-    `objects` (it overrides `split`): comma-separated registry names, mesh files (.obj/.stl/.ply) or folders
-    of mesh files (every supported file in it, sorted). Mesh files are imported (and checked) here, all of
-    them before any trial runs; they get split and category "user" and are scaled by `scale` (e.g. 0.001
-    for millimetres).
-
-    skipped: when a list, a mesh file that cannot be imported is appended to it as {"file", "reason"} and
-      the rest are used (`evaluate` without --strict); when None (strict) its MeshImportError is raised.
-
-    Raises:
-      UnknownObjectError, MeshImportError, ValueError: a bad name, file (strict), folder or split; a
-      ValueError too when no object is left.
-    """
-    from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, MeshImportError, load_user_mesh
-    from adadex_drake.objects.registry import SPLITS, UnknownObjectError, list_objects
-
-    registry = {e.name: e for e in list_objects()}
-    if not objects:
-        if split != "all" and split not in SPLITS:
-            raise ValueError(f"unknown split {split!r}; splits: {', '.join(SPLITS)}, all")
-        entries = [e for s in (SPLITS if split == "all" else (split,)) for e in list_objects(s)]
-        return [EvalObject(e.name, e.name, e.split, e.category) for e in entries]
-    out: list[EvalObject] = []
-    for item in (s.strip() for s in objects.split(",")):
-        if not item:
-            continue
-        if item in registry:
-            e = registry[item]
-            out.append(EvalObject(e.name, e.name, e.split, e.category))  # `scale` is for mesh files only
-            continue
-        path = Path(item).expanduser()
-        if path.is_dir():
-            files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUPPORTED_EXTENSIONS)
-            if not files:
-                raise ValueError(f"--objects: folder {path} has no mesh files ({', '.join(SUPPORTED_EXTENSIONS)})")
-        elif path.suffix or "/" in item or os.sep in item or path.exists():
-            files = [path]
-        else:
-            from adadex_drake.objects.registry import resolve_object
-            resolve_object(item)  # raises UnknownObjectError with close names
-            raise UnknownObjectError(f"unknown object {item!r}")
-        for f in files:
-            try:
-                model = load_user_mesh(f, scale=scale)  # raises MeshImportError naming the problem
-            except MeshImportError as e:
-                if skipped is None:
-                    raise
-                skipped.append({"file": str(f.resolve()), "reason": e.problem})
-                continue
-            out.append(EvalObject(model.name, str(f.resolve()), "user", "user", scale))
-    keys = [o.key for o in out]
-    dup = sorted({k for k in keys if keys.count(k) > 1})
-    if dup:
-        raise ValueError(f"--objects: several objects are named {', '.join(dup)} (mesh files with the same stem?)")
-    if not out:
-        raise ValueError("--objects: no objects given" if not skipped else
-                         f"--objects: none of the {len(skipped)} mesh file(s) could be imported, e.g. "
-                         f"{skipped[0]['file']}: {skipped[0]['reason']}")
-    return out
-
-
 # ---- trials -----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Trial:
     method: str
     split: str
     category: str
-    object: str  # EvalObject.key
+    object: str  # SelectedObject.key
     object_spec: str
     scale: float
     index: int
@@ -145,7 +70,7 @@ class Trial:
         return (self.method, self.object, self.index)
 
 
-def plan_trials(methods: list[str], objects: list[EvalObject], trials_per_object: int, seed: int) -> list[Trial]:
+def plan_trials(methods: list[str], objects: list[SelectedObject], trials_per_object: int, seed: int) -> list[Trial]:
     """All trials, interleaved (trial index, then object, then method) so an interrupted run has balanced,
     paired results."""
     return [Trial(m, o.split, o.category, o.key, o.spec, o.scale, i, trial_seed(seed, o.key, i))
@@ -363,7 +288,7 @@ class EvalConfig:
     ppo_policy: str | None = None
     map_grasp: str = ""  # YAML overrides of MapGraspConfig (MethodContext.map_grasp)
     methods: list = field(default_factory=list)
-    objects: list = field(default_factory=list)  # [EvalObject as dict]
+    objects: list = field(default_factory=list)  # [SelectedObject as dict]
     skipped_objects: list = field(default_factory=list)  # [{"file", "reason"}]: mesh files that did not import
     trials_per_object: int = 10
     command: str = ""

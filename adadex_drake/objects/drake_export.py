@@ -324,6 +324,23 @@ COACD_TIME_LIMIT_S = 300.0
 COACD_CHILD_COMMAND = (sys.executable, "-m", "adadex_drake.objects.coacd_child")
 
 
+def solid_pieces(parts: list[np.ndarray], grid: float = _HULL_GRID) -> list[trimesh.Trimesh]:
+    """The snapped hulls (`snapped_hull`) of CoACD's pieces (vertex arrays), without the slivers: a piece
+    with no volume, or one that the grid collapses to a point, a segment or a plane (qhull cannot build a
+    hull of it; measured on a pybullet_data random mesh), adds queries but no contact."""
+    from scipy.spatial import QhullError
+
+    pieces = []
+    for vertices in parts:
+        try:
+            hull = snapped_hull(vertices, grid)
+        except QhullError:
+            continue
+        if hull.volume > 1e-12:
+            pieces.append(hull)
+    return pieces
+
+
 def convex_decomposition(
     mesh: trimesh.Trimesh, settings: ConvexDecompositionSettings = DEFAULT_DECOMPOSITION
 ) -> list[trimesh.Trimesh]:
@@ -364,12 +381,7 @@ def convex_decomposition(
                 deterministic=-proc.returncode not in _KILLED_FROM_OUTSIDE)
         with np.load(target) as out:
             parts = [out[f"piece_{i}"] for i in range(len(out.files))]
-    pieces = []
-    for vertices in parts:
-        hull = snapped_hull(vertices)
-        # Slivers with no volume add queries but no contact: drop them.
-        if hull.volume > 1e-12:
-            pieces.append(hull)
+    pieces = solid_pieces(parts)
     if not pieces:
         raise ConvexDecompositionError("CoACD returned no convex piece with positive volume")
     # CoACD's piece order depends on its tree search; sort by centroid for a stable file order.

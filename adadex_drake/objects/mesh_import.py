@@ -156,6 +156,8 @@ def _check_size(path: Path, mesh: trimesh.Trimesh, scale: float) -> None:
     lo, hi = SIZE_RANGE_M
     if lo <= size <= hi:
         return
+    if not size > 0.0:  # every face on one point (degenerate triangles): no scale helps
+        raise MeshImportError(path, "every face is degenerate: its vertices all lie on one point")
     suggestion = 0.1 / size * scale  # the scale that would make the object 10 cm across
     hint = f"try --scale {suggestion:.3g} (makes it 10 cm)"
     if size > hi:
