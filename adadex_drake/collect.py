@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from adadex_drake.config.scenario import CONTACT_MODELS, load_scenario
-from adadex_drake.data.collector import load_collect_config, plan_tasks, provenance, run_tasks
+from adadex_drake.data.collector import changed_meshes, load_collect_config, plan_tasks, provenance, run_tasks
 from adadex_drake.data.pairs import METRICS, PAIR_KINDS, PAPER_PAIRING, PairingRule, write_pairs
 from adadex_drake.data.stats import format_stats, write_report
 from adadex_drake.data.store import AttemptStore, shard_name
@@ -66,6 +66,12 @@ def _run(argv) -> int:
     store = AttemptStore(args.out, create=True, attrs={"command": prov["command"], "seed": args.seed})
     done = store.finished_shards(repair=True, log=lambda m: tqdm.write(m))
     tasks = plan_tasks(str(store.path), objects, args.attempts_per_object, args.seed, scenario, config, prov)
+    changed = changed_meshes(tasks, done)
+    if changed:
+        print(f"{args.out}: the store's shards of these objects came from other mesh files, so a resumed store "
+              f"would mix two meshes under one name; use another --out:\n  " + "\n  ".join(changed),
+              file=sys.stderr)
+        return 2
     todo = [t for t in tasks if shard_name(t.object_name, t.shard_index) not in done]
     attempts = sum(a["num_attempts"] for a in done.values())
     successes = 0

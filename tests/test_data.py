@@ -380,3 +380,11 @@ def test_collect_on_a_folder_of_the_users_meshes(tmp_path):
     assert np.all(np.isfinite(rows["object_cloud"]))
     (name,) = store.shard_names()
     assert store.read_shard(name)[1]["object_spec"] == str((meshes / "crate.obj").resolve())
+    # Resuming the store on the same file plans nothing new; on a changed file it is refused (by name).
+    from adadex_drake.data.collector import changed_meshes
+    done = store.finished_shards(repair=False)
+    assert changed_meshes(plan_tasks(str(store.path), objects, 1, 0, _scenario(), cfg, provenance(0)), done) == []
+    trimesh.creation.box(extents=(0.05, 0.07, 0.10)).export(meshes / "crate.obj")
+    edited = _objects("seen", str(meshes), [])
+    (why,) = changed_meshes(plan_tasks(str(store.path), edited, 1, 0, _scenario(), cfg, provenance(0)), done)
+    assert why.startswith("crate: shard 0")

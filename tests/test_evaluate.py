@@ -99,6 +99,40 @@ def test_resolve_objects_splits_names_and_bad_input(tmp_path):
     assert user[0].spec == str((tmp_path / "carton.obj").resolve())
 
 
+def test_a_run_is_not_resumed_or_merged_on_a_changed_mesh_file(tmp_path):
+    """Mesh files are recorded with the SHA-256 of their bytes: resuming into a folder, or merging folders,
+    whose runs saw another file under the same path is refused, where it would mix two objects."""
+    import dataclasses
+    import hashlib
+
+    import trimesh
+
+    from adadex_drake.atomic_io import write_json_atomic
+    from adadex_drake.eval.merge import MergeError, merge_evaluations
+    from adadex_drake.eval.protocol import EvalConfig, check_resumable
+    mesh = tmp_path / "carton.obj"
+    trimesh.creation.box((0.05, 0.04, 0.08)).export(mesh)
+    (before,) = resolve_objects("seen", str(mesh))
+    assert before.sha256 == hashlib.sha256(mesh.read_bytes()).hexdigest()
+    assert resolve_objects("seen", "box_00")[0].sha256 == ""  # registry objects are built from code
+    runs = {}
+    for name in ("a", "b"):
+        runs[name] = tmp_path / name
+        runs[name].mkdir()
+        (runs[name] / "trials.jsonl").write_text("")
+    cfg = EvalConfig(methods=["heuristic"], objects=[dataclasses.asdict(before)])
+    write_json_atomic(runs["a"] / "config.json", cfg.as_json())
+    assert check_resumable(runs["a"], cfg) is not None  # the same file: resumable
+    trimesh.creation.box((0.05, 0.04, 0.09)).export(mesh)
+    (after,) = resolve_objects("seen", str(mesh))
+    changed = EvalConfig(methods=["heuristic"], objects=[dataclasses.asdict(after)])
+    with pytest.raises(ValueError, match="carton.*changed"):
+        check_resumable(runs["a"], changed)
+    write_json_atomic(runs["b"] / "config.json", changed.as_json())
+    with pytest.raises(MergeError, match="carton.*other contents"):
+        merge_evaluations(tmp_path / "merged", [runs["a"], runs["b"]])
+
+
 def test_objects_that_cannot_be_imported_are_skipped_with_the_reason_or_stop_a_strict_run(tmp_path):
     import trimesh
 

@@ -109,6 +109,7 @@ class ShardTask:
     object_scale: float = 1.0
     object_split: str = ""  # "" = the registry entry's
     object_category: str = ""
+    object_sha256: str = ""  # a mesh file's bytes: resuming refuses a store whose shards had another file
 
 
 @dataclass
@@ -233,6 +234,7 @@ def run_shard(task: ShardTask) -> ShardSummary:
     attrs = {
         "object": task.object_name, "category": category, "split": split,
         "object_spec": task.object_spec or task.object_name, "object_scale": task.object_scale,
+        "object_sha256": task.object_sha256,
         "contact": scenario.contact, "shard_index": task.shard_index, "shard_seed": task.shard_seed,
         "num_unreachable": len(unreachable), "unreachable": unreachable,
         "reasons": [r.reason for r, *_ in records], "timelines": [r.timeline for r, *_ in records],
@@ -291,8 +293,20 @@ def plan_tasks(store_path: str, objects: list, attempts_per_object: int, seed: i
             tasks.append(ShardTask(store_path, obj.key, k, shard_seed(seed, obj.key, k), scenario_yaml,
                                    config_yaml, prov, object_spec=obj.spec if user else "",
                                    object_scale=obj.scale, object_split=obj.split if user else "",
-                                   object_category=obj.category if user else ""))
+                                   object_category=obj.category if user else "",
+                                   object_sha256=obj.sha256 if user else ""))
     return tasks
+
+
+def changed_meshes(tasks: list[ShardTask], done: dict[str, dict]) -> list[str]:
+    """Why some finished shards of a store do not match the planned tasks' mesh files: a shard collected on
+    a file with other contents (`object_sha256`) under the same name. Empty when they all match."""
+    out = []
+    for t in tasks:
+        attrs = done.get(shard_name(t.object_name, t.shard_index))
+        if attrs and t.object_sha256 and attrs.get("object_sha256", t.object_sha256) != t.object_sha256:
+            out.append(f"{t.object_name}: shard {t.shard_index} was collected on another {t.object_spec}")
+    return out
 
 
 SHARDS_PER_WORKER = 20

@@ -63,6 +63,8 @@ def merge_evaluations(out, sources) -> dict:
             if (was.get("spec"), was.get("scale")) != (o.get("spec"), o.get("scale")):
                 raise MergeError(f"object {o['key']}: {was.get('spec')} x {was.get('scale')} in one source, "
                                  f"{o.get('spec')} x {o.get('scale')} in {folder}")
+            if was.get("sha256") and o.get("sha256") and was["sha256"] != o["sha256"]:
+                raise MergeError(f"object {o['key']}: the mesh file {o.get('spec')} had other contents in {folder}")
         methods += [m for m in cfg.get("methods", []) if m not in methods]
         for r in records:
             key = TrialLog.key(r)

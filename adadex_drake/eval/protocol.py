@@ -326,6 +326,8 @@ def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
         was = old_objects.get(o["key"])
         if was and (was.get("spec"), was.get("scale")) != (o["spec"], o["scale"]):
             diff.append(f"object {o['key']}: {was.get('spec')} x {was.get('scale')} -> {o['spec']} x {o['scale']}")
+        elif was and was.get("sha256") and o.get("sha256") and was["sha256"] != o["sha256"]:
+            diff.append(f"object {o['key']}: the mesh file {o['spec']} changed since the run began")
     if diff:
         raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(diff)}); its trials would not "
                          "be comparable. Use another --out, or the same settings to resume it")

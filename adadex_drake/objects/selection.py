@@ -6,11 +6,12 @@ folder of a user's own meshes can be evaluated on and trained on alike.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["SelectedObject", "resolve_objects"]
+__all__ = ["SelectedObject", "file_sha256", "resolve_objects"]
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,12 @@ class SelectedObject:
     split: str  # a registry split, `TRAIN_EXTRA_SPLIT`, or "user" for mesh files
     category: str
     scale: float = 1.0
+    sha256: str = ""  # a mesh file's bytes (resuming or merging runs refuses a changed file); "" = registry
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.0,
@@ -82,7 +89,7 @@ def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.
                     raise
                 skipped.append({"file": str(f.resolve()), "reason": e.problem})
                 continue
-            out.append(SelectedObject(model.name, str(f.resolve()), "user", "user", scale))
+            out.append(SelectedObject(model.name, str(f.resolve()), "user", "user", scale, file_sha256(f)))
     keys = [o.key for o in out]
     dup = sorted({k for k in keys if keys.count(k) > 1})
     if dup:
