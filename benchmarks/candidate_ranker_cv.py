@@ -8,7 +8,13 @@ hypothesis's rank in the fixed order. In each held-out scene the best-scored hyp
 its outcome is compared with the first hypothesis's (the deployed choice) and with the best one (an
 oracle).
 
-    python benchmarks/candidate_ranker_cv.py results/cand_s11.jsonl results/cand_se_s12.jsonl [--seed 0]
+`--geometry` re-observes each scene (the candidate oracle's scenario and seed: the same cloud) and adds
+analytic grasp features of each hypothesis's contact targets: grasp width (cm), the alignment of the
+thumb's and the fingers' surface normals (local PCA of the cloud, pointing outwards) with the grasp line,
+the torque arm of the cloud's centroid about the grasp line (cm), the grasp centre's height above the
+centroid (cm), the grasp line's tilt, the contacts' local flatness.
+
+    python benchmarks/candidate_ranker_cv.py results/cand_s11.jsonl results/cand_se_s12.jsonl [--geometry] [--seed 0]
 """
 
 import argparse
@@ -19,7 +25,12 @@ import numpy as np
 import torch
 
 HYPOTHESES = 8  # 4 directions x 2 thumb sides at the default height: the deployed whole-object candidates
-FEATURES = {"all": slice(0, 12 + HYPOTHESES), "pad distances": slice(0, 6), "rank only": slice(12, 12 + HYPOTHESES)}
+BASE = 12 + HYPOTHESES  # pad distances (6), own-id probabilities (6), rank one-hot
+GEOMETRY = 7
+FEATURES = {"all": list(range(BASE)), "pad distances": list(range(6)), "rank only": list(range(12, BASE))}
+GEOMETRY_FEATURES = {"geometry": list(range(BASE, BASE + GEOMETRY)),
+                     "geometry + rank": [*range(12, BASE), *range(BASE, BASE + GEOMETRY)],
+                     "geometry + all": list(range(BASE + GEOMETRY))}
 
 
 def scene_features(row: dict) -> tuple[np.ndarray, np.ndarray] | None:
@@ -34,6 +45,42 @@ def scene_features(row: dict) -> tuple[np.ndarray, np.ndarray] | None:
         own = [probs[k, k + 1] for k in range(6)]
         x.append(np.concatenate([np.minimum(c["pad_surface_m"], 0.05) * 100.0, own, np.eye(HYPOTHESES)[j]]))
     return np.asarray(x, dtype=np.float32), np.asarray([float(c["success"]) for c in cands], dtype=np.float32)
+
+
+def observed_cloud(row: dict) -> np.ndarray:
+    """The scene's object cloud (N, 3) in W, observed as `candidate_oracle.py` observed it."""
+    from adadex_drake.config.scenario import load_scenario
+    from adadex_drake.data.executor import AttemptExecutor
+
+    scenario = load_scenario(data="contact: point\n").for_trial(row["object"], row["scene_seed"])
+    return AttemptExecutor(scenario).observe(np.random.default_rng(row["scene_seed"])).xyz_W
+
+
+def geometry_features(cloud: np.ndarray, targets: dict, k: int = 16) -> np.ndarray:
+    """Analytic features (GEOMETRY,) of a thumb-opposition hypothesis: see the module docstring."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(cloud, dtype=float)
+    centre = pts.mean(axis=0)
+    t = {int(pad): np.asarray(p, dtype=float) for pad, p in targets.items()}
+    thumb, fingers = t[5], [t[pad] for pad in (1, 2, 3, 4) if pad in t]
+    finger_mean = np.mean(fingers, axis=0)
+    width = float(np.linalg.norm(finger_mean - thumb))
+    u = (finger_mean - thumb) / max(width, 1e-9)
+    tree = cKDTree(pts)
+    normals, flatness = [], []
+    for q in [thumb, *fingers]:
+        _, nb = tree.query(q, k)
+        local = pts[nb] - pts[nb].mean(axis=0)
+        w, v = np.linalg.eigh(local.T @ local)
+        n = v[:, 0] if v[:, 0] @ (q - centre) >= 0 else -v[:, 0]
+        normals.append(n)
+        flatness.append(w[0] / max(w.sum(), 1e-12))
+    mid = 0.5 * (thumb + finger_mean)
+    d = centre - mid
+    arm = float(np.linalg.norm(d - (d @ u) * u))
+    return np.array([width * 100.0, normals[0] @ -u, np.mean([n @ u for n in normals[1:]]), arm * 100.0,
+                     (mid[2] - centre[2]) * 100.0, abs(u[2]), 10.0 * np.mean(flatness)], dtype=np.float32)
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2):
@@ -57,17 +104,25 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("files", nargs="+", help="candidate_oracle.py outputs (JSON lines)")
+    p.add_argument("--geometry", action="store_true", help="add analytic features (re-observes every scene)")
     p.add_argument("--seed", type=int, default=0, help="seeds the assignment of objects to folds")
     args = p.parse_args(argv)
-    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)  # deterministic reductions in the fits
     scenes = []
     for f in args.files:
         with open(f) as fh:
             for line in fh:
                 row = json.loads(line)
                 feats = scene_features(row)
-                if feats is not None:
-                    scenes.append((row["object"], *feats))
+                if feats is None:
+                    continue
+                x, y = feats
+                if args.geometry:
+                    cands = [c for c in row["candidates"] if c["name"].startswith("hypothesis")
+                             and "height 0.40" in c["name"]][:HYPOTHESES]
+                    cloud = observed_cloud(row)
+                    x = np.concatenate([x, [geometry_features(cloud, c["targets"]) for c in cands]], axis=1)
+                scenes.append((row["object"], x, y))
     if not scenes:
         p.error("no scene with all whole-object hypotheses executed")
     objects = sorted({s[0] for s in scenes})
@@ -76,7 +131,7 @@ def main(argv=None) -> int:
     print(f"{len(scenes)} scenes of {len(objects)} objects, {HYPOTHESES} hypotheses each, "
           f"{np.mean([s[2].mean() for s in scenes]):.1%} of them lift")
     print(f"{'features':<16} {'first hypothesis':>17} {'learned pick':>13} {'best (oracle)':>14}")
-    for name, cols in FEATURES.items():
+    for name, cols in {**FEATURES, **(GEOMETRY_FEATURES if args.geometry else {})}.items():
         first, pick, best = [], [], []
         for k in range(5):
             train = [s for s in scenes if fold[s[0]] != k]
