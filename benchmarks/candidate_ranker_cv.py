@@ -14,7 +14,12 @@ thumb's and the fingers' surface normals (local PCA of the cloud, pointing outwa
 the torque arm of the cloud's centroid about the grasp line (cm), the grasp centre's height above the
 centroid (cm), the grasp line's tilt, the contacts' local flatness.
 
-    python benchmarks/candidate_ranker_cv.py results/cand_s11.jsonl results/cand_se_s12.jsonl [--geometry] [--seed 0]
+`--touch` prints, per file, what a touch-then-choose policy would lift: try the hypotheses in their order
+(up to K), close on each, and lift the first whose pre-lift touch has the thumb and at least `n` pads in
+contact (else the K-th: where the hand is). No learning, no fit: the recorded touch of each candidate.
+
+    python benchmarks/candidate_ranker_cv.py results/cand_s11.jsonl results/cand_se_s12.jsonl \
+        [--geometry] [--touch] [--seed 0]
 """
 
 import argparse
@@ -83,6 +88,21 @@ def geometry_features(cloud: np.ndarray, targets: dict, k: int = 16) -> np.ndarr
                      (mid[2] - centre[2]) * 100.0, abs(u[2]), 10.0 * np.mean(flatness)], dtype=np.float32)
 
 
+def touch_then_choose(rows: list[dict], tries: int, min_pads: int) -> list[bool]:
+    """Per scene with all whole-object hypotheses executed: the outcome of the first of the first `tries`
+    hypotheses whose touch has the thumb (pad 5) and >= `min_pads` pads in contact, else of the last tried."""
+    out = []
+    for row in rows:
+        cands = [c for c in row["candidates"] if c["name"].startswith("hypothesis")
+                 and "height 0.40" in c["name"]][:HYPOTHESES]
+        if len(cands) < HYPOTHESES or any("touch_pads" not in c for c in cands):
+            continue
+        tried = cands[:tries]
+        good = [c for c in tried if 5 in c["touch_pads"] and len(c["touch_pads"]) >= min_pads]
+        out.append(bool((good[0] if good else tried[-1])["success"]))
+    return out
+
+
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2):
     """A standardised L2 logistic regression (L-BFGS); returns a scoring function."""
     mu, sd = x.mean(0), x.std(0) + 1e-6
@@ -105,6 +125,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("files", nargs="+", help="candidate_oracle.py outputs (JSON lines)")
     p.add_argument("--geometry", action="store_true", help="add analytic features (re-observes every scene)")
+    p.add_argument("--touch", action="store_true", help="also the touch-then-choose policy, per file")
     p.add_argument("--seed", type=int, default=0, help="seeds the assignment of objects to folds")
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # deterministic reductions in the fits
@@ -144,6 +165,14 @@ def main(argv=None) -> int:
                 pick.append(y[int(np.argmax(score(x[:, cols])))])
                 best.append(y.max())
         print(f"{name:<16} {np.mean(first):>17.1%} {np.mean(pick):>13.1%} {np.mean(best):>14.1%}")
+    if args.touch:
+        print("touch-then-choose (lifts; K hypotheses tried at most, thumb and >= n pads in contact):")
+        for f in args.files:
+            with open(f) as fh:
+                rows = [json.loads(line) for line in fh]
+            cells = [f"K {k}, n {n}: {np.mean(touch_then_choose(rows, k, n)):.0%}"
+                     for k in (1, 2, 3, 8) for n in (3, 4)]
+            print(f"  {f} ({len(touch_then_choose(rows, 1, 3))} scenes): " + "; ".join(cells))
     return 0
 
 
