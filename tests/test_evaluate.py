@@ -218,7 +218,7 @@ def test_every_method_is_registered_with_its_name():
              "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
              "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation",
              "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
-             "intuitive-closed-loop-learned"}
+             "intuitive-closed-loop-learned", "adadexgrasp-switch"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name

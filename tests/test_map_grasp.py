@@ -220,3 +220,40 @@ def test_outer_wall_pinches_a_rings_tube_and_leaves_a_solid_object_whole(scene):
     no_walls = MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(outer_wall=False))
     assert no_walls.propose(ring, np.full_like(np.zeros((len(ring), NUM_PADS + 1)), 1.0 / 7),
                             np.zeros((0, 29))).sources[0] == "hypothesis yaw +0 deg, height 0.40"
+
+
+def test_the_switch_corrector_proposes_the_next_hypothesis_within_the_palms_turn(scene):
+    """`NextHypothesisCorrector` (method adadexgrasp-switch): after a predicted failure, the first hypothesis
+    after the current target's in the deployed order (wrapping around; the current one found by its palm
+    pose, so a squeezed target counts) whose palm is within 60 deg of the first's (the deployed first
+    grasp, where the episode centres the root chart), in frame C."""
+    from adadex_drake.hand.state import quat_geodesic_angle
+    from adadex_drake.planning.next_hypothesis import NextHypothesisCorrector
+    pts, heuristic_grasp, _ = scene
+    p_WC = pts.mean(axis=0)
+    xyz_C = pts - p_WC
+    corrector = NextHypothesisCorrector()
+    grasps = corrector.hypothesis_grasps(xyz_C)
+    assert len(grasps) >= 4
+    np.testing.assert_allclose(grasps[0].p + p_WC, heuristic_grasp.p, atol=2e-3)  # the heuristic's grasp, in C
+    p_vt = np.zeros((len(xyz_C), 13))
+    p_vt[:, :3] = xyz_C
+    hand = np.zeros((0, 4))
+
+    def expected(i):
+        for k in range(1, len(grasps)):
+            g = grasps[(i + k) % len(grasps)]
+            if quat_geodesic_angle(g.q, grasps[0].q) <= np.deg2rad(60.0):
+                return g
+        return grasps[i]
+
+    for i in range(len(grasps)):
+        squeezed = HandState(grasps[i].p, grasps[i].q, grasps[i].j + 0.2)
+        got = corrector.propose(p_vt, hand, squeezed, squeezed)
+        np.testing.assert_allclose(got.p, expected(i).p)
+        assert quat_geodesic_angle(got.q, grasps[0].q) <= np.deg2rad(60.0) + 1e-9 or got is squeezed
+    assert not np.allclose(corrector.propose(p_vt, hand, grasps[0], grasps[0]).p, grasps[0].p)  # it moves
+    few = p_vt[:8]  # no hypothesis from 8 points: the target stays
+    assert corrector.propose(few, hand, grasps[0], grasps[0]) is grasps[0]
+    with pytest.raises(ValueError, match="max_turn_deg"):
+        NextHypothesisCorrector(max_turn_deg=0.0)

@@ -266,6 +266,13 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
                        _refinement(scenario, ctx, judge, corrector, final_grasp))
 
 
+def _build_hypothesis_switch(ctx, scenario, name):
+    from adadex_drake.planning.next_hypothesis import NextHypothesisCorrector
+    cmap, pose, classifier = (_base_model(ctx, m, name) for m in ("cmap", "pose", "classifier"))
+    return MethodParts(_learned_proposer(ctx, cmap, pose, scenario),
+                       _refinement(scenario, ctx, classifier, NextHypothesisCorrector(map_grasp_config(ctx))))
+
+
 def _build_resample(ctx, scenario, name):
     from adadex_drake.eval.baselines import ResampleCorrector
     cmap, pose, classifier = (_base_model(ctx, m, name) for m in ("cmap", "pose", "classifier"))
@@ -379,6 +386,9 @@ def _registry() -> dict[str, MethodSpec]:
                    "success it returns to the best-judged grasp before lifting (RefinementConfig.final_grasp "
                    "best)", _with_name(_build_adadexgrasp, final_grasp="best"),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-switch", "the decoded first grasp; the classifier triggers a re-grasp at the next "
+                   "contact hypothesis instead of an adapter correction (planning.next_hypothesis)",
+                   _build_hypothesis_switch, models=("cmap", "pose", "classifier"), closed_loop=True),
         MethodSpec("resample-cl", "learned proposer; the classifier triggers a fresh grasp from the generator",
                    _build_resample, models=("cmap", "pose", "classifier"), closed_loop=True,
                    paper=(59, 52, 46), paper_name="UniDexGrasp-CL"),
