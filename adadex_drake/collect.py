@@ -22,13 +22,7 @@ from adadex_drake.data.stats import format_stats, write_report
 from adadex_drake.data.store import AttemptStore, shard_name
 from adadex_drake.errors import AdadexError
 from adadex_drake.objects.registry import SPLITS, TRAIN_EXTRA_SPLIT
-from adadex_drake.objects.selection import SelectedObject, resolve_objects
-
-
-def _objects(split: str, names: str | None, skipped: list | None = None) -> list[SelectedObject]:
-    """The objects of `split`, or of `names`: registry names, mesh files or folders of them
-    (`objects.selection.resolve_objects`)."""
-    return resolve_objects(split, names, skipped=skipped)
+from adadex_drake.objects.selection import resolve_objects
 
 
 def _run(argv) -> int:
@@ -54,7 +48,7 @@ def _run(argv) -> int:
         p.error("--attempts-per-object must be >= 1")
     skipped = None if args.strict else []
     try:
-        objects = _objects(args.split, args.objects, skipped)
+        objects = resolve_objects(args.split, args.objects, skipped=skipped)
     except (AdadexError, KeyError, ValueError) as e:
         p.error(str(e))
     for s in skipped or []:

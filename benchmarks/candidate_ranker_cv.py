@@ -38,11 +38,20 @@ GEOMETRY_FEATURES = {"geometry": list(range(BASE, BASE + GEOMETRY)),
                      "geometry + all": list(range(BASE + GEOMETRY))}
 
 
-def scene_features(row: dict) -> tuple[np.ndarray, np.ndarray] | None:
-    """(features (H, 20), outcomes (H,)) of a scene's whole-object hypotheses in their order, or None."""
+def whole_object_hypotheses(row: dict, needs: str) -> list[dict] | None:
+    """A scene's whole-object hypotheses (the deployed 8, default height) in their order, or None when one
+    is missing or has no `needs` field (it could not be built or executed)."""
     cands = [c for c in row["candidates"] if c["name"].startswith("hypothesis") and "height 0.40" in c["name"]]
     cands = cands[:HYPOTHESES]
-    if len(cands) < HYPOTHESES or any("pad_surface_m" not in c for c in cands):
+    if len(cands) < HYPOTHESES or any(needs not in c for c in cands):
+        return None
+    return cands
+
+
+def scene_features(row: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """(features (H, 20), outcomes (H,)) of a scene's whole-object hypotheses in their order, or None."""
+    cands = whole_object_hypotheses(row, "pad_surface_m")
+    if cands is None:
         return None
     x = []
     for j, c in enumerate(cands):
@@ -93,9 +102,8 @@ def touch_then_choose(rows: list[dict], tries: int, min_pads: int) -> list[bool]
     hypotheses whose touch has the thumb (pad 5) and >= `min_pads` pads in contact, else of the last tried."""
     out = []
     for row in rows:
-        cands = [c for c in row["candidates"] if c["name"].startswith("hypothesis")
-                 and "height 0.40" in c["name"]][:HYPOTHESES]
-        if len(cands) < HYPOTHESES or any("touch_pads" not in c for c in cands):
+        cands = whole_object_hypotheses(row, "touch_pads")
+        if cands is None:
             continue
         tried = cands[:tries]
         good = [c for c in tried if 5 in c["touch_pads"] and len(c["touch_pads"]) >= min_pads]
@@ -139,10 +147,9 @@ def main(argv=None) -> int:
                     continue
                 x, y = feats
                 if args.geometry:
-                    cands = [c for c in row["candidates"] if c["name"].startswith("hypothesis")
-                             and "height 0.40" in c["name"]][:HYPOTHESES]
                     cloud = observed_cloud(row)
-                    x = np.concatenate([x, [geometry_features(cloud, c["targets"]) for c in cands]], axis=1)
+                    x = np.concatenate([x, [geometry_features(cloud, c["targets"])
+                                            for c in whole_object_hypotheses(row, "targets")]], axis=1)
                 scenes.append((row["object"], x, y))
     if not scenes:
         p.error("no scene with all whole-object hypotheses executed")

@@ -44,13 +44,14 @@ def regions(labels: np.ndarray, xyz: np.ndarray) -> dict[int, np.ndarray]:
 
 
 def geometry_map(xyz: np.ndarray, pads: np.ndarray, radius: float) -> np.ndarray:
-    """No model: each point within `radius` (m) of a pad (pads (6, 3)) labelled with the nearest such pad."""
+    """No model: each point within `radius` (m) of a pad (pads (6, 3)) labelled with the nearest such pad
+    (`map_around_grasp` with probability 1 for each point's nearest pad, 0 for the others)."""
+    from adadex_drake.planning.map_decoder import map_around_grasp
+
     d = np.linalg.norm(xyz[:, None, :] - pads[None, :, :], axis=2)
-    labels = np.where(d.min(axis=1) <= radius, np.argmin(d, axis=1) + 1, 0)
-    for k in range(1, 7):
-        if 0 < (labels == k).sum() < MIN_REGION_POINTS:
-            labels[labels == k] = 0
-    return labels
+    nearest = np.zeros((len(xyz), pads.shape[0] + 1))
+    nearest[np.arange(len(xyz)), np.argmin(d, axis=1) + 1] = 1.0
+    return map_around_grasp(xyz, nearest, pads, radius=radius, min_probability=0.0, min_points=MIN_REGION_POINTS)
 
 
 def compare(labels: np.ndarray, measured: np.ndarray, xyz: np.ndarray) -> dict[str, float]:

@@ -344,14 +344,14 @@ def test_worker_pools_are_replaced_in_chunks_without_hanging(tmp_path, monkeypat
 
 
 def test_collect_plans_the_training_extras_only_with_their_split():
-    from adadex_drake.collect import _objects
     from adadex_drake.objects import TRAIN_EXTRA_SPLIT, list_objects, list_training_extras
+    from adadex_drake.objects.selection import resolve_objects  # what collect --split / --objects reads
 
-    extras = [o.key for o in _objects(TRAIN_EXTRA_SPLIT, None)]
+    extras = [o.key for o in resolve_objects(TRAIN_EXTRA_SPLIT, None)]
     assert extras == [e.name for e in list_training_extras()] and "bottle_x03" in extras
-    everything = [o.key for o in _objects("all", None)]
+    everything = [o.key for o in resolve_objects("all", None)]
     assert len(everything) == len(list_objects()) and not set(extras) & set(everything)
-    named = _objects("seen", "bottle_x03,box_00")  # by name, like any object
+    named = resolve_objects("seen", "bottle_x03,box_00")  # by name, like any object
     assert [(o.key, o.split) for o in named] == [("bottle_x03", TRAIN_EXTRA_SPLIT), ("box_00", "seen")]
 
 
@@ -361,17 +361,17 @@ def test_collect_on_a_folder_of_the_users_meshes(tmp_path):
     cannot be imported is skipped with its reason (or stops the command with --strict)."""
     import trimesh
 
-    from adadex_drake.collect import _objects
     from adadex_drake.objects import MeshImportError
+    from adadex_drake.objects.selection import resolve_objects
     meshes = tmp_path / "meshes"
     meshes.mkdir()
     trimesh.creation.box(extents=(0.05, 0.07, 0.09)).export(meshes / "crate.obj")
     (meshes / "broken.obj").write_text("v 0 0 0\nf 1 1 1\n")
     skipped = []
-    objects = _objects("seen", str(meshes), skipped)
+    objects = resolve_objects("seen", str(meshes), skipped=skipped)
     assert [o.key for o in objects] == ["crate"] and "broken.obj" in skipped[0]["file"]
     with pytest.raises(MeshImportError):
-        _objects("seen", str(meshes))
+        resolve_objects("seen", str(meshes))
     cfg = CollectConfig(attempts_per_shard=1, heuristic_per_shard=1, synthesis_per_shard=0)
     store = AttemptStore(tmp_path / "user.zarr", create=True)
     list(run_tasks(plan_tasks(str(store.path), objects, 1, 0, _scenario(), cfg, provenance(0)), workers=1))
@@ -385,6 +385,6 @@ def test_collect_on_a_folder_of_the_users_meshes(tmp_path):
     done = store.finished_shards(repair=False)
     assert changed_meshes(plan_tasks(str(store.path), objects, 1, 0, _scenario(), cfg, provenance(0)), done) == []
     trimesh.creation.box(extents=(0.05, 0.07, 0.10)).export(meshes / "crate.obj")
-    edited = _objects("seen", str(meshes), [])
+    edited = resolve_objects("seen", str(meshes), skipped=[])
     (why,) = changed_meshes(plan_tasks(str(store.path), edited, 1, 0, _scenario(), cfg, provenance(0)), done)
     assert why.startswith("crate: shard 0")

@@ -285,16 +285,12 @@ def plan_tasks(store_path: str, objects: list, attempts_per_object: int, seed: i
     tasks = []
     for k in range(shards):
         for obj in objects:
-            if isinstance(obj, str):
-                tasks.append(ShardTask(store_path, obj, k, shard_seed(seed, obj, k), scenario_yaml, config_yaml,
-                                       prov))
-                continue
-            user = obj.split == "user"
-            tasks.append(ShardTask(store_path, obj.key, k, shard_seed(seed, obj.key, k), scenario_yaml,
-                                   config_yaml, prov, object_spec=obj.spec if user else "",
-                                   object_scale=obj.scale, object_split=obj.split if user else "",
-                                   object_category=obj.category if user else "",
-                                   object_sha256=obj.sha256 if user else ""))
+            key = obj if isinstance(obj, str) else obj.key
+            task = ShardTask(store_path, key, k, shard_seed(seed, key, k), scenario_yaml, config_yaml, prov)
+            if not isinstance(obj, str) and obj.split == "user":  # a mesh file: the registry does not know it
+                task = dataclasses.replace(task, object_spec=obj.spec, object_scale=obj.scale, object_split=obj.split,
+                                           object_category=obj.category, object_sha256=obj.sha256)
+            tasks.append(task)
     return tasks
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from adadex_drake.atomic_io import write_json_atomic, write_text_atomic
 from adadex_drake.errors import AdadexError
-from adadex_drake.eval.protocol import COMPARABLE, TrialLog, comparable_settings, still_skipped
+from adadex_drake.eval.protocol import COMPARABLE, TrialLog, comparable_settings, object_difference, still_skipped
 
 __all__ = ["MergeError", "merge_evaluations"]
 
@@ -59,12 +59,9 @@ def merge_evaluations(out, sources) -> dict:
             raise MergeError(f"{folder} was run with other settings ({'; '.join(diff)}); its trials are not "
                              "comparable")
         for o in cfg.get("objects", []):
-            was = objects.setdefault(o["key"], o)
-            if (was.get("spec"), was.get("scale")) != (o.get("spec"), o.get("scale")):
-                raise MergeError(f"object {o['key']}: {was.get('spec')} x {was.get('scale')} in one source, "
-                                 f"{o.get('spec')} x {o.get('scale')} in {folder}")
-            if was.get("sha256") and o.get("sha256") and was["sha256"] != o["sha256"]:
-                raise MergeError(f"object {o['key']}: the mesh file {o.get('spec')} had other contents in {folder}")
+            why = object_difference(objects.setdefault(o["key"], o), o)
+            if why:
+                raise MergeError(f"object {o['key']}: {why} in {folder}")
         methods += [m for m in cfg.get("methods", []) if m not in methods]
         for r in records:
             key = TrialLog.key(r)

@@ -39,7 +39,7 @@ from adadex_drake.process_pool import one_torch_thread as _worker_init
 from adadex_drake.process_pool import run_in_worker_processes
 from adadex_drake.ray_tasks import run_on_ray
 
-__all__ = ["EVAL_SEED_DOMAIN", "Trial", "TrialLog", "TrialTask", "plan_trials",
+__all__ = ["EVAL_SEED_DOMAIN", "Trial", "TrialLog", "TrialTask", "object_difference", "plan_trials",
            "run_trial", "run_trials", "trial_seed"]
 
 #: Mixed into every trial seed so evaluation placements never coincide with the data engine's shards
@@ -324,14 +324,23 @@ def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
     old_objects = {o["key"]: o for o in old.get("objects", [])}
     for o in new["objects"]:
         was = old_objects.get(o["key"])
-        if was and (was.get("spec"), was.get("scale")) != (o["spec"], o["scale"]):
-            diff.append(f"object {o['key']}: {was.get('spec')} x {was.get('scale')} -> {o['spec']} x {o['scale']}")
-        elif was and was.get("sha256") and o.get("sha256") and was["sha256"] != o["sha256"]:
-            diff.append(f"object {o['key']}: the mesh file {o['spec']} changed since the run began")
+        why = object_difference(was, o) if was else None
+        if why:
+            diff.append(f"object {o['key']}: {why}")
     if diff:
         raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(diff)}); its trials would not "
                          "be comparable. Use another --out, or the same settings to resume it")
     return old
+
+
+def object_difference(a: dict, b: dict) -> str | None:
+    """Why two runs' records of one object (`SelectedObject` as dict) are not the same object, or None: another
+    mesh spec or scale, or the same mesh file with other bytes (records from before the SHA-256 pass)."""
+    if (a.get("spec"), a.get("scale")) != (b.get("spec"), b.get("scale")):
+        return f"{a.get('spec')} x {a.get('scale')} -> {b.get('spec')} x {b.get('scale')}"
+    if a.get("sha256") and b.get("sha256") and a["sha256"] != b["sha256"]:
+        return f"the mesh file {b.get('spec')} changed: other contents"
+    return None
 
 
 def still_skipped(configs: list[dict], objects: list[dict]) -> list[dict]:

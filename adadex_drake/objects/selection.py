@@ -51,7 +51,13 @@ def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.
     """
     from adadex_drake.objects.mesh_import import SUPPORTED_EXTENSIONS, MeshImportError, load_user_mesh
     from adadex_drake.objects.object_model import TRAIN_EXTRA_SPLIT
-    from adadex_drake.objects.registry import SPLITS, UnknownObjectError, list_objects, list_training_extras
+    from adadex_drake.objects.registry import (
+        SPLITS,
+        UnknownObjectError,
+        list_objects,
+        list_training_extras,
+        resolve_object,
+    )
 
     registry = {e.name: e for e in (*list_objects(), *list_training_extras())}
     if not objects:
@@ -78,7 +84,6 @@ def resolve_objects(split: str, objects: str | None = None, *, scale: float = 1.
         elif path.suffix or "/" in item or os.sep in item or path.exists():
             files = [path]
         else:
-            from adadex_drake.objects.registry import resolve_object
             resolve_object(item)  # raises UnknownObjectError with close names
             raise UnknownObjectError(f"unknown object {item!r}")
         for f in files:
