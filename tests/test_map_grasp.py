@@ -225,14 +225,14 @@ def test_outer_wall_pinches_a_rings_tube_and_leaves_a_solid_object_whole(scene):
 def test_the_switch_corrector_proposes_the_next_hypothesis_within_the_palms_turn(scene):
     """`NextHypothesisCorrector` (method adadexgrasp-switch): after a predicted failure, the first hypothesis
     after the current target's in the deployed order (wrapping around; the current one found by its palm
-    pose, so a squeezed target counts) whose palm is within 60 deg of the first's (the deployed first
-    grasp, where the episode centres the root chart), in frame C."""
+    pose, so a squeezed target counts) whose palm is within `max_turn_deg` of the first's (here 60 deg;
+    by default any: the episode re-centres the root chart on a re-grasp's turn), in frame C."""
     from adadex_drake.hand.state import quat_geodesic_angle
     from adadex_drake.planning.next_hypothesis import NextHypothesisCorrector
     pts, heuristic_grasp, _ = scene
     p_WC = pts.mean(axis=0)
     xyz_C = pts - p_WC
-    corrector = NextHypothesisCorrector()
+    corrector = NextHypothesisCorrector(max_turn_deg=60.0)
     grasps = corrector.hypothesis_grasps(xyz_C)
     assert len(grasps) >= 4
     np.testing.assert_allclose(grasps[0].p + p_WC, heuristic_grasp.p, atol=2e-3)  # the heuristic's grasp, in C
@@ -255,5 +255,9 @@ def test_the_switch_corrector_proposes_the_next_hypothesis_within_the_palms_turn
     assert not np.allclose(corrector.propose(p_vt, hand, grasps[0], grasps[0]).p, grasps[0].p)  # it moves
     few = p_vt[:8]  # no hypothesis from 8 points: the target stays
     assert corrector.propose(few, hand, grasps[0], grasps[0]) is grasps[0]
+    anywhere = NextHypothesisCorrector()  # default: no bound, each hypothesis's successor in order
+    for i in range(len(grasps)):
+        np.testing.assert_allclose(anywhere.propose(p_vt, hand, grasps[i], grasps[i]).p,
+                                   grasps[(i + 1) % len(grasps)].p)
     with pytest.raises(ValueError, match="max_turn_deg"):
         NextHypothesisCorrector(max_turn_deg=0.0)

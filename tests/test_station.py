@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from pydrake.common.eigen_geometry import AngleAxis
+from pydrake.math import RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import LeafSystem
 
 from adadex_drake.config.scenario import load_scenario
@@ -82,6 +84,41 @@ def test_desired_state_holds_the_hand_where_commanded():
     sim.AdvanceTo(0.5)
     out = HandState.from_vector(station.GetOutputPort("hand.state_estimated").Eval(ctx))
     np.testing.assert_allclose(out.p, target.p, atol=2e-3)
+
+
+def test_a_half_turn_of_the_palm_stays_inside_the_recentred_root_chart():
+    """A re-grasp with the thumb on the other side turns the palm ~180 deg: in the chart centred on the grasp
+    it leaves (80 deg of pitch) the command raises; after `recentre_chart_for_regrasp` the commanded geodesic
+    stays inside the chart and the simulated hand arrives at the new orientation."""
+    from pydrake.systems.analysis import Simulator
+
+    from adadex_drake.eval.episode import recentre_chart_for_regrasp
+    from adadex_drake.hand.state import quat_geodesic_angle
+    from adadex_drake.planning.interpolation import interpolate
+    station = MakeGraspStation(_scenario())
+    sim = Simulator(station)
+    ctx = sim.get_mutable_context()
+    station.place_object(ctx, np.random.default_rng(0))
+    start = HandState([0.0, 0.0, 0.35], RollPitchYaw(0.3, 0.2, 0.1).ToQuaternion().wxyz(), np.zeros(22))
+    # About the palm normal (its y axis, the chart's pitch axis): the thumb to the other side of the object.
+    turn = RotationMatrix(AngleAxis(np.deg2rad(175.0), np.array([0.05, 1.0, 0.05]) / np.sqrt(1.005)))
+    end = HandState(start.p, (start.X_AP().rotation() @ turn).ToQuaternion().wxyz(), start.j)
+    station.hand.set_hand_state(station.plant_context(ctx), start)
+    station.set_root_chart(ctx, start.X_AP())
+    desired = station.GetInputPort("hand.desired_state")
+    desired.FixValue(ctx, interpolate(start, end, 0.5).to_vector())
+    converter = station.desired_to_plant
+    with pytest.raises(Exception, match="re-centre"):  # the converter reads the command in the chart
+        converter.get_plant_desired_state_output_port().Eval(station.GetSubsystemContext(converter, ctx))
+    recentre_chart_for_regrasp(station, ctx, end)
+    assert quat_geodesic_angle(station.hand.get_hand_state(station.plant_context(ctx)).q, start.q) < 1e-9
+    for k, u in enumerate(np.linspace(0.0, 1.0, 21)):
+        desired.FixValue(ctx, interpolate(start, end, u).to_vector())
+        sim.AdvanceTo(0.05 * (k + 1))
+    sim.AdvanceTo(ctx.get_time() + 0.5)
+    out = HandState.from_vector(station.GetOutputPort("hand.state_estimated").Eval(ctx))
+    assert quat_geodesic_angle(out.q, end.q) < np.deg2rad(3.0)
+    np.testing.assert_allclose(out.p, end.p, atol=5e-3)
 
 
 def test_ik_pregrasp_is_collision_free_against_the_true_object():

@@ -21,7 +21,7 @@ from pydrake.systems.analysis import Simulator
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, off_table_reason, pose_change
-from adadex_drake.hand.model import chart_centred_on
+from adadex_drake.hand.model import chart_along, chart_centred_on, chart_covers
 from adadex_drake.hand.sdf import PART_COLOURS
 from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import HandState
@@ -105,6 +105,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     tactile = (np.zeros(6), np.zeros(6))
     step = 0.05
     drawn_prelifts = 0
+    regrasps_seen = 0
     off_table = ""
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
@@ -114,6 +115,9 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             break  # ends here, before the falling body's state drifts to NaN
         status = status_port.Eval(seq_ctx)
         mode = status.mode
+        if status.regrasps > regrasps_seen:
+            regrasps_seen = status.regrasps
+            recentre_chart_for_regrasp(station, st_ctx, status.pregrasp)
         prelifts = sum(1 for stage, _ in status.timeline if stage == "pre_lift")
         if meshcat is not None and prelifts > drawn_prelifts and mode in (Mode.PRE_LIFT, Mode.LIFT, Mode.RELEASE):
             drawn_prelifts = prelifts  # every iteration of the closed loop: P_vt and the classifier's y_k
@@ -151,6 +155,22 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                                                 "proposer_error": proposer_error,
                                                 **first_grasp,
                                                 **refinement_extras(pipeline, ctx)})
+
+
+def recentre_chart_for_regrasp(station, station_context, pregrasp: HandState | None) -> None:
+    """Before a re-grasp turns the palm to `pregrasp`'s orientation, re-centres the hand's root chart (see
+    `hand.model`) on that turn's geodesic when the current chart does not cover it, so a re-grasp at a
+    hypothesis half a turn away (the thumb on the other side) stays inside the chart. Called while the
+    re-grasp releases (the sequencer's status is polled every 50 ms; release takes 0.3 s), when the palm
+    is still at the grasp it leaves. Small turns (the adapter's corrections) keep the chart."""
+    if pregrasp is None:
+        return
+    hand = station.hand
+    plant_context = station.plant_context(station_context)
+    R_now = hand.palm_body.EvalPoseInWorld(plant_context).rotation()
+    R_new = pregrasp.X_AP().rotation()
+    if not chart_covers(hand.root_chart(plant_context), R_now, R_new):
+        station.set_root_chart(station_context, chart_along(R_now, R_new, pregrasp.p))
 
 
 def proposer_failure(proposer, target: HandState | None, root_context) -> str:

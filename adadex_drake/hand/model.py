@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.geometry import (
     AddContactMaterial,
     CollisionFilterDeclaration,
@@ -25,7 +26,7 @@ from pydrake.geometry import (
     RoleAssign,
     SceneGraph,
 )
-from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import (
@@ -145,6 +146,51 @@ class HandModel:
 def chart_centred_on(s: HandState) -> RigidTransform:
     """A root chart whose origin and axes are the palm pose of s: the root joints read zero there."""
     return s.X_AP()
+
+
+def chart_covers(X_WR: RigidTransform, R_WA, R_WB, *, samples: int = 19,
+                 max_pitch: float = np.deg2rad(60.0)) -> bool:
+    """Whether chart X_WR reads every palm orientation on the geodesic from R_WA to R_WB (RotationMatrix)
+    with |pitch| <= max_pitch (rad) and no jump of the yaw or roll angle across +-pi."""
+    return _path_pitch(X_WR.rotation(), R_WA, R_WB, samples) <= max_pitch
+
+
+def chart_along(R_WA, R_WB, p_WO) -> RigidTransform:
+    """A root chart (origin p_WO, metres) in which the palm can turn from orientation R_WA to R_WB
+    (RotationMatrix) along their geodesic without leaving it: the chart centred on the geodesic's midpoint,
+    or the one whose yaw axis is the rotation axis (there the pitch stays at asin of the axis's palm-x
+    component), whichever keeps the smaller |pitch| along the way. A half turn of the palm about any axis
+    is covered, where a chart centred on either end leaves it at 80 deg of pitch."""
+    R_AB = R_WA.inverse() @ R_WB
+    aa = R_AB.ToAngleAxis()
+    R_mid = R_WA @ RotationMatrix(AngleAxis(0.5 * aa.angle(), aa.axis()))
+    n = aa.axis()  # the rotation axis, in A's frame and the midpoint's (both rotate about it)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, n)
+    x /= np.linalg.norm(x)
+    C = RotationMatrix(np.column_stack([x, np.cross(n, x), n]))  # C e_z = n
+    yaw0 = RollPitchYaw(C.inverse()).yaw_angle()
+    C = C @ RotationMatrix.MakeZRotation(yaw0)  # the chart reads yaw 0 at the midpoint
+    candidates = [R_mid, R_mid @ C]
+    best = min(candidates, key=lambda R_WR: _path_pitch(R_WR, R_WA, R_WB, 19))
+    return RigidTransform(best, np.asarray(p_WO, dtype=float))
+
+
+def _path_pitch(R_WR, R_WA, R_WB, samples: int) -> float:
+    """The largest |pitch| (rad) chart R_WR reads along the geodesic from R_WA to R_WB; inf when its yaw or
+    roll jumps across +-pi on the way (the command would wrap around)."""
+    R_AB = R_WA.inverse() @ R_WB
+    aa = R_AB.ToAngleAxis()
+    worst, last = 0.0, None
+    for u in np.linspace(0.0, 1.0, samples):
+        R_RP = R_WR.inverse() @ R_WA @ RotationMatrix(AngleAxis(u * aa.angle(), aa.axis()))
+        rpy = RollPitchYaw(R_RP)
+        angles = np.array([rpy.yaw_angle(), rpy.roll_angle()])
+        if last is not None and np.any(np.abs(angles - last) > np.pi / 2):
+            return np.inf
+        last = angles
+        worst = max(worst, abs(rpy.pitch_angle()))
+    return worst
 
 
 def root_positions_from_pose(X_WP: RigidTransform, X_WR: RigidTransform) -> np.ndarray:

@@ -7,11 +7,11 @@ is often better answered by another grasp altogether. `NextHypothesisCorrector` 
 predicted failure, the contact hypothesis that follows the current target in the deployed order
 (`planning.map_grasp.MapGraspProposer.ordered_hypotheses`, solved by the same IK); the sequencer's
 re-grasp (open, retreat, re-plan the reach, approach) takes the hand there. It keeps no state: the
-current hypothesis is the one nearest the current target. Only hypotheses whose palm is within
-`max_turn_deg` of the first hypothesis's are proposed: the episode commands the hand's root in a chart
-centred on the first grasp's orientation (`eval.episode`), and a palm ~85 deg away (the thumb moved to the
-other side) leaves it (a recorded error of the trial: 4 of 80 development trials without the bound, 1
-with the bound measured from the current target instead).
+current hypothesis is the one nearest the current target. `max_turn_deg` bounds the palm rotation of a
+proposed hypothesis from the first one (default 180: any). The simulated hand's root is a chain of six
+joints read in a chart (`hand.model`); the episode re-centres that chart on the re-grasp's turn
+(`eval.episode.recentre_chart_for_regrasp`), so a hypothesis with the thumb on the other side is
+reachable (before that, a bound of 60 deg kept re-grasps inside the chart centred on the first grasp).
 
 All positions in frame C (W translated to the cloud's centroid: its axes are W's), metres.
 """
@@ -33,7 +33,7 @@ class NextHypothesisCorrector:
       max_turn_deg: the largest palm rotation (deg) of a proposed hypothesis from the first one.
     """
 
-    def __init__(self, config: MapGraspConfig | None = None, *, max_turn_deg: float = 60.0):
+    def __init__(self, config: MapGraspConfig | None = None, *, max_turn_deg: float = 180.0):
         if not 0.0 < max_turn_deg <= 180.0:
             raise ValueError(f"NextHypothesisCorrector: max_turn_deg must be in (0, 180], got {max_turn_deg}")
         self.config = config or MapGraspConfig()
