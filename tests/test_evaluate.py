@@ -410,7 +410,7 @@ def test_a_raising_judge_is_in_the_trial_record_and_the_reports_error_count(tmp_
             raise RuntimeError("classifier checkpoint is for another hand")
 
     class KeepTarget:
-        def propose(self, p_vt_C, hand_cloud_C, state_C, target_C):
+        def propose(self, p_vt_C, hand_cloud_C, state_C, target_C, *, iteration=0):
             return target_C
 
     trial = Trial("adadexgrasp", "seen", "box", "box_00", "box_00", 1.0, 0, trial_seed(0, "box_00", 0))

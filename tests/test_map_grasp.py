@@ -261,3 +261,28 @@ def test_the_switch_corrector_proposes_the_next_hypothesis_within_the_palms_turn
                                    grasps[(i + 1) % len(grasps)].p)
     with pytest.raises(ValueError, match="max_turn_deg"):
         NextHypothesisCorrector(max_turn_deg=0.0)
+
+
+def test_adapt_then_switch_corrects_locally_first_then_moves_to_the_next_hypothesis(scene):
+    """`AdaptThenSwitchCorrector` (method adadexgrasp-adapt-switch): the adapter's correction for the first
+    `local_corrections` iterations; after them the hypothesis after the one nearest the (adapted) target."""
+    from adadex_drake.planning.next_hypothesis import AdaptThenSwitchCorrector, NextHypothesisCorrector
+
+    class Nudge:  # a stand-in adapter: 4 mm along x
+        def propose(self, p_vt_C, hand_cloud_C, state_C, target_C, *, iteration=0):
+            return HandState(target_C.p + [0.004, 0.0, 0.0], target_C.q, target_C.j)
+
+    pts, _, _ = scene
+    xyz_C = pts - pts.mean(axis=0)
+    p_vt = np.zeros((len(xyz_C), 13))
+    p_vt[:, :3] = xyz_C
+    hand = np.zeros((0, 4))
+    switch = NextHypothesisCorrector()
+    grasps = switch.hypothesis_grasps(xyz_C)
+    corrector = AdaptThenSwitchCorrector(Nudge(), switch, local_corrections=1)
+    adapted = corrector.propose(p_vt, hand, grasps[0], grasps[0], iteration=0)
+    np.testing.assert_allclose(adapted.p, grasps[0].p + [0.004, 0.0, 0.0])
+    np.testing.assert_allclose(corrector.propose(p_vt, hand, adapted, adapted, iteration=1).p, grasps[1].p)
+    np.testing.assert_allclose(corrector.propose(p_vt, hand, grasps[1], grasps[1], iteration=2).p, grasps[2].p)
+    with pytest.raises(ValueError, match="local_corrections"):
+        AdaptThenSwitchCorrector(Nudge(), switch, local_corrections=-1)

@@ -307,9 +307,11 @@ class ShiftCorrector:
     def __init__(self, step=(0.0, 0.0, 0.005)):
         self.step = np.asarray(step)
         self.calls = []
+        self.iterations = []
 
-    def propose(self, p_vt_C, hand_cloud_C, state_C, target_C):
+    def propose(self, p_vt_C, hand_cloud_C, state_C, target_C, *, iteration=0):
         self.calls.append((state_C, target_C))
+        self.iterations.append(iteration)
         return HandState(target_C.p + self.step, target_C.q, target_C.j)
 
 
@@ -505,6 +507,7 @@ def test_predicted_failures_regrasp_K_times_then_lift():
     assert codes == [Decision.REGRASP] * 5 + [Decision.LIFT]
     # Once per pre-lift entry although the refinement updates every period.
     assert len(judge.calls) == 6 and len(corrector.calls) == 5
+    assert corrector.iterations == [0, 1, 2, 3, 4]  # the loop tells the corrector how many came before
     assert [name for name, _ in seq.status.timeline].count("pre_lift") == 6
     # Each re-grasp corrects the target being executed (world frame), so the steps add up.
     for i, (_, _, s_new) in enumerate(seq.consumed[:5]):
@@ -585,7 +588,7 @@ def test_a_failing_judge_lifts_and_logs_the_error():
 
 def test_a_failing_corrector_lifts_and_records_the_error_with_its_iteration():
     class Broken:
-        def propose(self, *args):
+        def propose(self, *args, **kwargs):
             raise IndexError("index 7 is out of bounds")  # not only ValueError / RuntimeError are caught
 
     seq, out, _, _ = run_scripted_loop(RecordingJudge(0.1), Broken(), t_end=0.5)

@@ -111,7 +111,7 @@ class MoveCloserCorrector:
         self._palm_pad_P = np.asarray(self.spec.pad(NUM_PADS).xyz, dtype=np.float64)
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
-                target_C: HandState) -> HandState:
+                target_C: HandState, *, iteration: int = 0) -> HandState:
         active = pads_in_contact(p_vt_C)
         j = target_C.j.copy()
         for pad, idx in self._joints.items():
@@ -168,7 +168,7 @@ class ResampleCorrector:
         return labels
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
-                target_C: HandState) -> HandState:
+                target_C: HandState, *, iteration: int = 0) -> HandState:
         p_obj = np.asarray(p_vt_C, dtype=np.float64)[:, :6].copy()
         key = content_digest(np.asarray(p_vt_C), state_C.to_vector(), target_C.to_vector())
         g = _generator(self.seed, key)
@@ -231,8 +231,9 @@ class DenseTactileCorrector:
         self._corrector = AdapterCorrector(model, seed=seed, correction_target=correction_target)
         self.saturation_force = float(saturation_force)
 
-    def propose(self, p_vt_C, hand_cloud_C, state_C, target_C) -> HandState:
-        return self._corrector.propose(dense_p_vt(p_vt_C, self.saturation_force), hand_cloud_C, state_C, target_C)
+    def propose(self, p_vt_C, hand_cloud_C, state_C, target_C, *, iteration: int = 0) -> HandState:
+        return self._corrector.propose(dense_p_vt(p_vt_C, self.saturation_force), hand_cloud_C, state_C, target_C,
+                                       iteration=iteration)
 
 
 # ---- analytic proposer ------------------------------------------------------------------------------

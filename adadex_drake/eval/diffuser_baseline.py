@@ -222,7 +222,7 @@ class EvaluatorGradientCorrector(_EvaluatorInputs):
         self.spec = spec or shadow_hand_spec()
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
-                target_C: HandState) -> HandState:
+                target_C: HandState, *, iteration: int = 0) -> HandState:
         return target_C.apply_correction(self.ascend(p_vt_C, state_C, target_C)[0], self.spec)
 
     def ascend(self, p_vt_C: np.ndarray, state_C: HandState, target_C: HandState) -> tuple[np.ndarray, list]:

@@ -251,7 +251,7 @@ def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last"):
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
-def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True):
+def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True, switch=False):
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -262,6 +262,9 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
             judge = DenseTactileJudge(classifier, sat)
         if adapter.config.get("dense_tactile"):
             corrector = DenseTactileCorrector(adapter, sat, seed=ctx.seed % (2**31))
+    if switch:
+        from adadex_drake.planning.next_hypothesis import AdaptThenSwitchCorrector, NextHypothesisCorrector
+        corrector = AdaptThenSwitchCorrector(corrector, NextHypothesisCorrector(map_grasp_config(ctx)))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
                        _refinement(scenario, ctx, judge, corrector, final_grasp))
 
@@ -389,6 +392,10 @@ def _registry() -> dict[str, MethodSpec]:
         MethodSpec("adadexgrasp-switch", "the decoded first grasp; the classifier triggers a re-grasp at the next "
                    "contact hypothesis instead of an adapter correction (planning.next_hypothesis)",
                    _build_hypothesis_switch, models=("cmap", "pose", "classifier"), closed_loop=True),
+        MethodSpec("adadexgrasp-adapt-switch", "as adadexgrasp; the first correction is the adapter's, each "
+                   "later one a re-grasp at the next contact hypothesis (planning.next_hypothesis)",
+                   _with_name(_build_adadexgrasp, switch=True), models=("cmap", "pose", "classifier", "adapter"),
+                   closed_loop=True),
         MethodSpec("resample-cl", "learned proposer; the classifier triggers a fresh grasp from the generator",
                    _build_resample, models=("cmap", "pose", "classifier"), closed_loop=True,
                    paper=(59, 52, 46), paper_name="UniDexGrasp-CL"),

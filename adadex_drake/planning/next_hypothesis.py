@@ -22,7 +22,7 @@ from adadex_drake.hand.state import HandState, quat_geodesic_angle, state_distan
 from adadex_drake.planning.heuristic_proposer import GraspProposalError
 from adadex_drake.planning.map_grasp import MapGraspConfig, MapGraspProposer
 
-__all__ = ["NextHypothesisCorrector"]
+__all__ = ["AdaptThenSwitchCorrector", "NextHypothesisCorrector"]
 
 
 class NextHypothesisCorrector:
@@ -53,7 +53,7 @@ class NextHypothesisCorrector:
         return grasps
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
-                target_C: HandState) -> HandState:
+                target_C: HandState, *, iteration: int = 0) -> HandState:
         """The first hypothesis after the one whose palm pose is nearest `target_C`'s (in order, wrapping
         around) whose palm is within `max_turn_deg` of the first hypothesis's; `target_C` itself when there
         is none (or the cloud of P_vt, its x y z columns, gives no reachable hypothesis)."""
@@ -69,3 +69,24 @@ class NextHypothesisCorrector:
             if quat_geodesic_angle(g.q, grasps[0].q) <= self.max_turn:
                 return g
         return target_C
+
+
+class AdaptThenSwitchCorrector:
+    """`systems.grasp_refinement.Corrector`: the adapter's local correction first, then other hypotheses.
+
+    The first `local_corrections` corrections of an episode are `adapter`'s (the paper's diffusion adapter:
+    a small move from the grasp at hand); after them each predicted failure re-grasps at the next contact
+    hypothesis (`NextHypothesisCorrector`: the one after the hypothesis nearest the current target, so the
+    first switch leaves the adapted first grasp for the second hypothesis). The loop passes `iteration`.
+    """
+
+    def __init__(self, adapter, switch: NextHypothesisCorrector, *, local_corrections: int = 1):
+        if local_corrections < 0:
+            raise ValueError(f"AdaptThenSwitchCorrector: local_corrections must be >= 0, got {local_corrections}")
+        self.adapter, self.switch, self.local_corrections = adapter, switch, int(local_corrections)
+
+    def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
+                target_C: HandState, *, iteration: int = 0) -> HandState:
+        """The adapter's correction while `iteration` < `local_corrections`, else the next hypothesis."""
+        corrector = self.adapter if iteration < self.local_corrections else self.switch
+        return corrector.propose(p_vt_C, hand_cloud_C, state_C, target_C, iteration=iteration)

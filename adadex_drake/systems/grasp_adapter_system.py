@@ -58,7 +58,7 @@ class AdapterCorrector:
         return self.sample_correction(p_vt_C, state_C, key=key, target_C=target_C)
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
-                target_C: HandState) -> HandState:
+                target_C: HandState, *, iteration: int = 0) -> HandState:
         """The next grasp target in C."""
         delta = self.correction(p_vt_C, state_C, target_C)
         base = target_C if self.correction_target == "target" else state_C

@@ -70,8 +70,10 @@ class Corrector(Protocol):
     """Proposes the next grasp target after a predicted failure. All arguments and the result in frame C."""
 
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
-                target_C: HandState) -> HandState:
-        """P_vt (N, 13), hand cloud (M, 4), measured state, current target -> new target (HandState or (29,))."""
+                target_C: HandState, *, iteration: int = 0) -> HandState:
+        """P_vt (N, 13), hand cloud (M, 4), measured state, current target -> new target (HandState or (29,)).
+        `iteration`: how many corrections this episode made before this one (0 for the first; the loop's
+        count, kept in its context)."""
         ...
 
 
@@ -350,7 +352,7 @@ class GraspRefinement(VisuoTactileInputs):
             return lift(f"predicted success {y:.3f} <= tau {cfg.tau} after K = {cfg.max_iterations} corrections")
         try:
             target_C = state_to_C(commanded_W, obs.p_WC)
-            new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C))
+            new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C, iteration=k))
             new_W = state_from_C(new_C, obs.p_WC).to_vector()
             delta = target_C.correction_to(new_C)
         except Exception as e:  # likewise for the corrector
