@@ -218,7 +218,7 @@ def test_every_method_is_registered_with_its_name():
              "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
              "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation",
              "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
-             "intuitive-closed-loop-learned", "adadexgrasp-switch"}
+             "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -270,6 +270,11 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     assert isinstance(build_method("resample-cl", ctx, scenario).refinement.corrector, ResampleCorrector)
     intuitive = build_method("intuitive-closed-loop", ctx, scenario)
     assert isinstance(intuitive.refinement.judge, ContactCountJudge)
+    from adadex_drake.planning.next_hypothesis import AdaptThenSwitchCorrector
+    from adadex_drake.systems.grasp_adapter_system import AdapterCorrector
+    hybrid = build_method("adadexgrasp-adapt-switch", ctx, scenario).refinement.corrector
+    assert isinstance(hybrid, AdaptThenSwitchCorrector) and isinstance(hybrid.adapter, AdapterCorrector)
+    assert hybrid.adapter.seed == 5  # wrapped with the refinement's seed, as adadexgrasp's adapter is
 
 
 # ---- baselines ----------------------------------------------------------------------------------------

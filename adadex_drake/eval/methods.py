@@ -264,7 +264,10 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
             corrector = DenseTactileCorrector(adapter, sat, seed=ctx.seed % (2**31))
     if switch:
         from adadex_drake.planning.next_hypothesis import AdaptThenSwitchCorrector, NextHypothesisCorrector
-        corrector = AdaptThenSwitchCorrector(corrector, NextHypothesisCorrector(map_grasp_config(ctx)))
+        from adadex_drake.systems.grasp_adapter_system import as_corrector
+        cfg = _refinement_config(ctx, final_grasp)  # the adapter wrapped as GraspRefinement would wrap it
+        local = as_corrector(corrector, seed=cfg.seed, correction_target=cfg.correction_target)
+        corrector = AdaptThenSwitchCorrector(local, NextHypothesisCorrector(map_grasp_config(ctx)))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
                        _refinement(scenario, ctx, judge, corrector, final_grasp))
 
