@@ -5,6 +5,7 @@ and prints: simulated time, wall time of the simulation loop, real-time factor (
 diagram build time, total wall time, peak resident memory and the outcome.
 
     python benchmarks/sim_speed.py [--objects box_00,fruit_00] [--contacts point,hydroelastic] [--seed 0]
+        [--pad-hints 0.006]   # hydroelastic again with a coarser fingertip mesh (the shipped one: 4 mm)
 
 box_00 is a 12-triangle box mesh (as cheap as a primitive); fruit_00 is a bumpy ellipsoid whose collision
 mesh is decimated to 800 triangles. Single-threaded: run it on an otherwise idle core.
@@ -28,6 +29,18 @@ CHILD = r"""
 import json, resource, sys
 from adadex_drake.config.scenario import load_scenario
 from adadex_drake.eval.episode import run_episode
+if float(sys.argv[4]) > 0:  # the five distal links' resolution hint (m): the station builds this hand instead
+    import functools, tempfile
+    from pathlib import Path
+    sys.path.insert(0, sys.argv[5])
+    from tactile_resolution import spec_with_pad_hint
+    import adadex_drake.diagrams.station as station_module
+    from adadex_drake.hand.model import AddShadowHand
+    from adadex_drake.hand.sdf import generate_hand_sdf
+    spec = spec_with_pad_hint(float(sys.argv[4]))
+    sdf = Path(tempfile.mkdtemp()) / "hand.sdf"
+    sdf.write_text(generate_hand_sdf(spec))
+    station_module.AddShadowHand = functools.partial(AddShadowHand, spec=spec, sdf_path=sdf)
 s = load_scenario()
 s.object, s.contact, s.seed = sys.argv[1], sys.argv[2], int(sys.argv[3])
 s.validate()
@@ -76,24 +89,31 @@ def main() -> int:
     p.add_argument("--contacts", default="point,hydroelastic")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mujoco-xml", default=None, help="MuJoCo scene for the reference (default: gymnasium-robotics'")
+    p.add_argument("--pad-hints", default="", help="hydroelastic rows again with these resolution hints (m, "
+                   "comma-separated) on the five distal links, as benchmarks/tactile_resolution.py sets them")
     args = p.parse_args()
     ref_rtf, ref_line = mujoco_reference(args.mujoco_xml, seed=args.seed)
     print(ref_line)
     env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     print(f"{'contact':<13}{'object':<11}{'sim s':>7}{'loop s':>8}{'RTF':>6}{'build s':>9}{'total s':>9}"
           f"{'peak MB':>9}{'/MuJoCo':>9}  outcome")
-    for contact in args.contacts.split(","):
+    rows = [(contact, 0.0) for contact in args.contacts.split(",")]
+    if "hydroelastic" in args.contacts.split(","):
+        rows += [("hydroelastic", float(h)) for h in args.pad_hints.split(",") if h]
+    here = os.path.dirname(os.path.abspath(__file__))
+    for contact, hint in rows:
+        label = f"hydro {hint * 1000:.0f}mm" if hint else contact
         for obj in args.objects.split(","):
-            out = subprocess.run([sys.executable, "-c", CHILD, obj, contact, str(args.seed)], env=env,
-                                 capture_output=True, text=True)
+            out = subprocess.run([sys.executable, "-c", CHILD, obj, contact, str(args.seed), str(hint), here],
+                                 env=env, capture_output=True, text=True)
             if out.returncode != 0:
-                print(f"{contact:<13}{obj:<11} failed to run:\n{out.stderr[-2000:]}")
+                print(f"{label:<13}{obj:<11} failed to run:\n{out.stderr[-2000:]}")
                 continue
             r = json.loads(out.stdout.strip().splitlines()[-1])
             outcome = "success" if r["success"] else f"failure: {r['reason']}"
             rtf = r["sim"] / r["sim_wall"]
             ratio = f"{rtf / ref_rtf:9.3f}" if ref_rtf else f"{'-':>9}"
-            print(f"{contact:<13}{obj:<11}{r['sim']:7.2f}{r['sim_wall']:8.2f}{rtf:6.2f}"
+            print(f"{label:<13}{obj:<11}{r['sim']:7.2f}{r['sim_wall']:8.2f}{rtf:6.2f}"
                   f"{r['build']:9.2f}{r['wall']:9.2f}{r['rss_mb']:9.0f}{ratio}  {outcome}")
     return 0
 
