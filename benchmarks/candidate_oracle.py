@@ -108,7 +108,7 @@ def _task(args):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--split", default="all")
-    p.add_argument("--objects", help="comma-separated registry names (overrides --split)")
+    p.add_argument("--objects", help="comma-separated registry names or mesh files (overrides --split)")
     p.add_argument("--placements", type=int, default=1, help="scenes per object")
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--weights", default=None, help="trained models folder (default: the shipped weights)")

@@ -23,11 +23,11 @@ contact (else the K-th: where the hand is). No learning, no fit: the recorded to
 """
 
 import argparse
-import json
 import sys
 
 import numpy as np
 import torch
+from scene_runs import scene_rows
 
 HYPOTHESES = 8  # 4 directions x 2 thumb sides at the default height: the deployed whole-object candidates
 BASE = 12 + HYPOTHESES  # pad distances (6), own-id probabilities (6), rank one-hot
@@ -139,18 +139,16 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)  # deterministic reductions in the fits
     scenes = []
     for f in args.files:
-        with open(f) as fh:
-            for line in fh:
-                row = json.loads(line)
-                feats = scene_features(row)
-                if feats is None:
-                    continue
-                x, y = feats
-                if args.geometry:
-                    cloud = observed_cloud(row)
-                    x = np.concatenate([x, [geometry_features(cloud, c["targets"])
-                                            for c in whole_object_hypotheses(row, "targets")]], axis=1)
-                scenes.append((row["object"], x, y))
+        for row in scene_rows(f):
+            feats = scene_features(row)
+            if feats is None:
+                continue
+            x, y = feats
+            if args.geometry:
+                cloud = observed_cloud(row)
+                x = np.concatenate([x, [geometry_features(cloud, c["targets"])
+                                        for c in whole_object_hypotheses(row, "targets")]], axis=1)
+            scenes.append((row["object"], x, y))
     if not scenes:
         p.error("no scene with all whole-object hypotheses executed")
     objects = sorted({s[0] for s in scenes})
@@ -175,8 +173,7 @@ def main(argv=None) -> int:
     if args.touch:
         print("touch-then-choose (lifts; K hypotheses tried at most, thumb and >= n pads in contact):")
         for f in args.files:
-            with open(f) as fh:
-                rows = [json.loads(line) for line in fh]
+            rows = scene_rows(f)
             cells = [f"K {k}, n {n}: {np.mean(touch_then_choose(rows, k, n)):.0%}"
                      for k in (1, 2, 3, 8) for n in (3, 4)]
             print(f"  {f} ({len(touch_then_choose(rows, 1, 3))} scenes): " + "; ".join(cells))

@@ -23,13 +23,12 @@ this script's scene seeds from its own --seed via `data.collector.shard_seed`).
 """
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-from scene_runs import done_scenes, run_scenes
+from scene_runs import done_scenes, run_scenes, scene_rows
 
 
 def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int,
@@ -184,7 +183,7 @@ def main(argv=None) -> int:
 
 
 def summarize(path: Path) -> None:
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = scene_rows(path)
     with_map = [r for r in rows if r["maps"]]
     print(f"{len(rows)} scenes, {len(with_map)} with a measured map")
     if not with_map:
