@@ -217,6 +217,30 @@ def test_an_object_under_the_table_ends_the_episode_at_once_as_a_failure():
     assert off_table_reason([0.5, 0.0, -0.2], size, 0.0, 1.0) == "object fell off the table at 1.00 s"
 
 
+def test_an_ejected_object_ends_the_episode_as_a_failure_before_its_state_is_nan():
+    # A contact blow-up (seen once in 156 development trials of a re-grasping method: 0.3 -> 16 m/s in
+    # 50 ms, NaN 15 ms later) must end the trial with its reason, not an exception from SceneGraph.
+    from pydrake.multibody.math import SpatialVelocity
+
+    from adadex_drake.eval.success import ejected_reason
+    scenario = _scenario(object="box_00", seed=0)
+    pipeline = MakeGraspPipeline(scenario, proposer=_FixedGrasp())
+    station = pipeline.station
+    place = station.place_object
+
+    def thrown(station_context, rng):
+        X_WO = place(station_context, rng)
+        station.plant.SetFreeBodySpatialVelocity(station.object_body, SpatialVelocity([0.0, 0.0, 0.0],
+                                                 [0.0, 0.0, 12.0]), station.plant_context(station_context))
+        return X_WO
+
+    station.place_object = thrown
+    result = run_episode(scenario, pipeline=pipeline, log=lambda *a: None)
+    assert not result.success and result.reason.startswith("object ejected at 0.05 s"), result.reason
+    assert ejected_reason(SpatialVelocity([0.0, 0.0, 30.0], [0.0, 0.0, -2.0]), 1.0) == ""  # a tumbling drop
+    assert "blew up" in ejected_reason(SpatialVelocity([0.0, 250.0, 0.0], [0.0, 0.0, 0.0]), 1.0)
+
+
 @pytest.mark.slow
 def test_push_test_pushes_the_held_object():
     from adadex_drake.eval.episode import SuccessCriteria

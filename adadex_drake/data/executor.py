@@ -29,7 +29,13 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W
-from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, off_table_reason, pose_change
+from adadex_drake.eval.success import (
+    SuccessCriteria,
+    ejected_reason,
+    lift_failure_reason,
+    off_table_reason,
+    pose_change,
+)
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.reach_planner import PlanningError
@@ -184,9 +190,12 @@ class AttemptExecutor:
         table = self.scenario.table
 
         def monitor(root_context):
-            off = off_table_reason(self.station.object_pose(self.station_context).translation(),
-                                       table.size, table.top_z, root_context.get_time())
-            if off:  # through the table or off it: stop before the falling body's state drifts to NaN
+            t = root_context.get_time()
+            off = (off_table_reason(self.station.object_pose(self.station_context).translation(),
+                                    table.size, table.top_z, t)
+                   or ejected_reason(self.station.object_body.EvalSpatialVelocityInWorld(
+                       self.station.plant_context(self.station_context)), t))
+            if off:  # through the table, off it or ejected: stop before the body's state drifts to NaN
                 snap["off_table"] = off
                 return EventStatus.ReachedTermination(None, "object left the table")
             mode = Mode(int(mode_port.Eval(seq_ctx)[0]))

@@ -47,6 +47,23 @@ def off_table_reason(p_WO: np.ndarray, table_size, table_top_z: float, t: float)
     return f"object fell off the table at {t:.2f} s"
 
 
+#: Speeds no grasp, lift or drop reaches (an object dropped from the 0.2 m lift lands at ~2 m/s): past them
+#: the contact solution has blown up, and the next steps turn the free body's state to NaN.
+EJECTED_SPEED = 5.0  # m/s
+EJECTED_SPIN = 200.0  # rad/s
+
+
+def ejected_reason(V_WO, t: float) -> str:
+    """"" while the object's spatial velocity V_WO (world; rad/s and m/s) is physical, else the failure
+    reason: the object was ejected (a contact blow-up), so the run stops before its state turns to NaN."""
+    w = float(np.linalg.norm(V_WO.rotational()))
+    v = float(np.linalg.norm(V_WO.translational()))
+    if v <= EJECTED_SPEED and w <= EJECTED_SPIN:
+        return ""
+    return (f"object ejected at {t:.2f} s ({v:.1f} m/s, {w:.0f} rad/s: the contact solution blew up; "
+            f"limits {EJECTED_SPEED:g} m/s, {EJECTED_SPIN:g} rad/s)")
+
+
 def pose_change(X0: RigidTransform, X1: RigidTransform) -> tuple[float, float]:
     """(distance m, angle rad) between two poses of the same frame."""
     moved = float(np.linalg.norm(X1.translation() - X0.translation()))
