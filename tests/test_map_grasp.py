@@ -286,3 +286,14 @@ def test_adapt_then_switch_corrects_locally_first_then_moves_to_the_next_hypothe
     np.testing.assert_allclose(corrector.propose(p_vt, hand, grasps[1], grasps[1], iteration=2).p, grasps[2].p)
     with pytest.raises(ValueError, match="local_corrections"):
         AdaptThenSwitchCorrector(Nudge(), switch, local_corrections=-1)
+
+
+def test_mirrored_first_swaps_each_direction_with_its_mirror(scene):
+    """`MapGraspConfig.mirrored_first` (a development option): the same hypotheses, each direction's
+    mirrored one (the thumb on the far side) before the other."""
+    pts, _, _ = scene
+    default = [h.label for h in MapGraspProposer(table_top_z=TABLE_Z).ordered_hypotheses(pts)]
+    mirrored = [h.label for h in MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(mirrored_first=True))
+                .ordered_hypotheses(pts)]
+    assert sorted(default) == sorted(mirrored) and default != mirrored
+    assert mirrored[0] == default[1] and mirrored[1] == default[0] and mirrored[0].endswith("mirrored")

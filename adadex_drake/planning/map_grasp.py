@@ -55,6 +55,9 @@ class MapGraspConfig:
     hypotheses: bool = True
     #: their horizontal directions, degrees from the cloud's narrowest one; both thumb sides of each.
     yaw_offsets_deg: List[float] = field(default_factory=_default_yaws)
+    #: within each direction, the mirrored hypothesis (the thumb on the side away from the cameras, the
+    #: fingers on the seen side) before the other one (a development option, docs/closed_loop.md).
+    mirrored_first: bool = False
     #: add the outer-wall pinches (`HeuristicGraspProposer.hypotheses(outer_wall=True)`): the thumb inside
     #: an opening (a bowl's rim, a ring's hole), at `wall_height_fraction` below the top.
     outer_wall: bool = True
@@ -137,6 +140,8 @@ class MapGraspProposer:
         cfg = self.config
         yaws = tuple(np.deg2rad(cfg.yaw_offsets_deg))
         whole = self.hypotheses.hypotheses(xyz_W, yaw_offsets=yaws, both_sides=True)
+        if cfg.mirrored_first:  # the pairs (a direction, its mirror) swapped
+            whole = [h for i in range(0, len(whole) - 1, 2) for h in (whole[i + 1], whole[i])]
         if not cfg.outer_wall:
             return whole
         walls = [h for h in self.hypotheses.hypotheses(xyz_W, yaw_offsets=yaws, both_sides=True, outer_wall=True,
