@@ -29,13 +29,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W
-from adadex_drake.eval.success import (
-    SuccessCriteria,
-    ejected_reason,
-    lift_failure_reason,
-    off_table_reason,
-    pose_change,
-)
+from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, object_lost_reason, pose_change
 from adadex_drake.hand.model import chart_centred_on
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.reach_planner import PlanningError
@@ -190,11 +184,9 @@ class AttemptExecutor:
         table = self.scenario.table
 
         def monitor(root_context):
-            t = root_context.get_time()
-            off = (off_table_reason(self.station.object_pose(self.station_context).translation(),
-                                    table.size, table.top_z, t)
-                   or ejected_reason(self.station.object_body.EvalSpatialVelocityInWorld(
-                       self.station.plant_context(self.station_context)), t))
+            off = object_lost_reason(self.station.object_pose(self.station_context).translation(),
+                                     self.station.object_velocity(self.station_context), table.size, table.top_z,
+                                     root_context.get_time())
             if off:  # through the table, off it or ejected: stop before the body's state drifts to NaN
                 snap["off_table"] = off
                 return EventStatus.ReachedTermination(None, "object left the table")

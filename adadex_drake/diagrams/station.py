@@ -128,6 +128,10 @@ class GraspStation(StationBase):
     def object_pose(self, station_context) -> RigidTransform:
         return self.object_body.EvalPoseInWorld(self.plant_context(station_context))
 
+    def object_velocity(self, station_context):
+        """V_WO: the object's spatial velocity in world (rad/s, m/s)."""
+        return self.object_body.EvalSpatialVelocityInWorld(self.plant_context(station_context))
+
 
 def _add_table(plant, table) -> None:
     size = np.asarray(table.size, dtype=float)

@@ -20,13 +20,7 @@ from pydrake.systems.analysis import Simulator
 
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
-from adadex_drake.eval.success import (
-    SuccessCriteria,
-    ejected_reason,
-    lift_failure_reason,
-    off_table_reason,
-    pose_change,
-)
+from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, object_lost_reason, pose_change
 from adadex_drake.hand.model import chart_along, chart_centred_on, chart_covers
 from adadex_drake.hand.sdf import PART_COLOURS
 from adadex_drake.hand.spec import shadow_hand_spec
@@ -115,10 +109,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     off_table = ""
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
-        off_table = (off_table_reason(station.object_pose(st_ctx).translation(), scenario.table.size,
-                                      scenario.table.top_z, ctx.get_time())
-                     or ejected_reason(station.object_body.EvalSpatialVelocityInWorld(station.plant_context(st_ctx)),
-                                       ctx.get_time()))
+        off_table = object_lost_reason(station.object_pose(st_ctx).translation(), station.object_velocity(st_ctx),
+                                       scenario.table.size, scenario.table.top_z, ctx.get_time())
         if off_table:
             break  # ends here, before the falling body's state drifts to NaN
         status = status_port.Eval(seq_ctx)

@@ -64,6 +64,12 @@ def ejected_reason(V_WO, t: float) -> str:
             f"limits {EJECTED_SPEED:g} m/s, {EJECTED_SPIN:g} rad/s)")
 
 
+def object_lost_reason(p_WO: np.ndarray, V_WO, table_size, table_top_z: float, t: float) -> str:
+    """"" while the object is on or above the table and moving physically, else why the run stops: the
+    reason of `off_table_reason` (position p_WO, m) or of `ejected_reason` (spatial velocity V_WO)."""
+    return off_table_reason(p_WO, table_size, table_top_z, t) or ejected_reason(V_WO, t)
+
+
 def pose_change(X0: RigidTransform, X1: RigidTransform) -> tuple[float, float]:
     """(distance m, angle rad) between two poses of the same frame."""
     moved = float(np.linalg.norm(X1.translation() - X0.translation()))

@@ -148,11 +148,14 @@ def chart_centred_on(s: HandState) -> RigidTransform:
     return s.X_AP()
 
 
-def chart_covers(X_WR: RigidTransform, R_WA, R_WB, *, samples: int = 19,
-                 max_pitch: float = np.deg2rad(60.0)) -> bool:
+#: orientations checked along a turn by `chart_covers` / `chart_along` (every ~10 deg of a half turn)
+_TURN_SAMPLES = 19
+
+
+def chart_covers(X_WR: RigidTransform, R_WA, R_WB, *, max_pitch: float = np.deg2rad(60.0)) -> bool:
     """Whether chart X_WR reads every palm orientation on the geodesic from R_WA to R_WB (RotationMatrix)
     with |pitch| <= max_pitch (rad) and no jump of the yaw or roll angle across +-pi."""
-    return _path_pitch(X_WR.rotation(), R_WA, R_WB, samples) <= max_pitch
+    return _path_pitch(X_WR.rotation(), R_WA, R_WB) <= max_pitch
 
 
 def chart_along(R_WA, R_WB, p_WO) -> RigidTransform:
@@ -172,17 +175,17 @@ def chart_along(R_WA, R_WB, p_WO) -> RigidTransform:
     yaw0 = RollPitchYaw(C.inverse()).yaw_angle()
     C = C @ RotationMatrix.MakeZRotation(yaw0)  # the chart reads yaw 0 at the midpoint
     candidates = [R_mid, R_mid @ C]
-    best = min(candidates, key=lambda R_WR: _path_pitch(R_WR, R_WA, R_WB, 19))
+    best = min(candidates, key=lambda R_WR: _path_pitch(R_WR, R_WA, R_WB))
     return RigidTransform(best, np.asarray(p_WO, dtype=float))
 
 
-def _path_pitch(R_WR, R_WA, R_WB, samples: int) -> float:
+def _path_pitch(R_WR, R_WA, R_WB) -> float:
     """The largest |pitch| (rad) chart R_WR reads along the geodesic from R_WA to R_WB; inf when its yaw or
     roll jumps across +-pi on the way (the command would wrap around)."""
     R_AB = R_WA.inverse() @ R_WB
     aa = R_AB.ToAngleAxis()
     worst, last = 0.0, None
-    for u in np.linspace(0.0, 1.0, samples):
+    for u in np.linspace(0.0, 1.0, _TURN_SAMPLES):
         R_RP = R_WR.inverse() @ R_WA @ RotationMatrix(AngleAxis(u * aa.angle(), aa.axis()))
         rpy = RollPitchYaw(R_RP)
         angles = np.array([rpy.yaw_angle(), rpy.roll_angle()])
