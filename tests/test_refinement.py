@@ -645,18 +645,19 @@ def test_refinement_with_the_learned_models():
         np.testing.assert_allclose(a, b, atol=1e-6)
 
 
-def test_refinement_drives_the_real_sequencer():
-    """GraspRefinement <-> GraspSequencer (IK planning against the cloud), without physics: the measured
-    state is held at the start pose (the sequencer reads it only to start)."""
+FAST_SEQUENCER = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_time=0.1, settle_time=0.05,
+                                 release_time=0.05, lift_time=0.1, hold_time=0.1)
+
+
+def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float):
+    """GraspRefinement <-> GraspSequencer (IK planning against a box cloud), without physics: the measured
+    state is held at the start pose (the sequencer reads it only to start) and the touch is `touch`'s (two
+    pads pressing). Returns (sequencer status, refinement log, commanded hand state at t_end, first target)."""
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
-    judge, corrector = RecordingJudge(0.1), ShiftCorrector(step=(0.0, 0.0, 0.004))
-    fast = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_time=0.1, settle_time=0.05,
-                           release_time=0.05, lift_time=0.1, hold_time=0.1)
     builder = DiagramBuilder()
-    seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=fast))
-    ref = builder.AddSystem(GraspRefinement(judge, corrector, RefinementConfig(max_iterations=3),
-                                            mapping_radius=RADIUS))
+    seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=FAST_SEQUENCER))
+    ref = builder.AddSystem(GraspRefinement(judge, corrector, config, mapping_radius=RADIUS))
     cloud = builder.AddSystem(ConstantValueSource(AbstractValue.Make(numpy_to_point_cloud(xyz, rgb))))
     builder.Connect(builder.AddSystem(ConstantVectorSource(target.to_vector())).get_output_port(),
                     seq.get_target_input_port())
@@ -673,18 +674,55 @@ def test_refinement_drives_the_real_sequencer():
     diagram = builder.Build()
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
-    sim.AdvanceTo(4.0)
-    status = seq.get_status_output_port().Eval(seq.GetMyContextFromRoot(ctx))
+    sim.AdvanceTo(t_end)
+    sctx = seq.GetMyContextFromRoot(ctx)
+    status = seq.get_status_output_port().Eval(sctx)
+    log = ref.get_log_output_port().Eval(ref.GetMyContextFromRoot(ctx))
+    return status, log, HandState.from_vector(seq.get_desired_state_output_port().Eval(sctx)), target
+
+
+def test_refinement_drives_the_real_sequencer():
+    judge, corrector = RecordingJudge(0.1), ShiftCorrector(step=(0.0, 0.0, 0.004))
+    status, log, _, target = run_real_loop(judge, corrector, RefinementConfig(max_iterations=3), 4.0)
     assert status.failure == "" and status.mode == Mode.DONE, status.timeline
     stages = [name for name, _ in status.timeline]
     assert stages.count("pre_lift") == 4 and stages.count("release") == 3 and stages[-3:] == ["lift", "hold", "done"]
     assert status.regrasps == 3 and len(judge.calls) == 4
     np.testing.assert_allclose(status.target.p, target.p + 3 * corrector.step, atol=1e-9)
-    log = ref.get_log_output_port().Eval(ref.GetMyContextFromRoot(ctx))
     assert [e["action"] for e in log] == ["regrasp"] * 3 + ["lift"]
     # Each judgement comes one period after the sequencer entered PRE_LIFT.
     entered = [t for name, t in status.timeline if name == "pre_lift"]
     np.testing.assert_allclose([e["time"] for e in log], np.asarray(entered) + 0.01, atol=1e-9)
+
+
+def test_lift_check_lets_a_lift_the_pads_carry_go_on_unchanged():
+    judge, corrector = RecordingJudge(0.9), ShiftCorrector()
+    status, log, desired, _ = run_real_loop(judge, corrector, RefinementConfig(lift_check=True), 3.0)
+    plain, plain_log, plain_desired, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), RefinementConfig(), 3.0)
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    assert status.timeline == plain.timeline and [e["action"] for e in log] == ["lift"]
+    assert corrector.calls == [] and status.regrasps == 0
+    np.testing.assert_array_equal(desired.to_vector(), plain_desired.to_vector())
+    np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
+
+
+def test_lift_check_aborts_a_lift_the_pads_lose_and_counts_the_corrections():
+    judge, corrector = RecordingJudge(0.9), ShiftCorrector(step=(0.0, 0.0, 0.004))
+    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=2)  # the touch has 2
+    status, log, desired, target = run_real_loop(judge, corrector, config, 5.0)
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    stages = [name for name, _ in status.timeline]
+    # Each alarm aborts the lift one period after it starts: back down (a release segment), open, retreat,
+    # re-grasp; after K corrections the lift goes on whatever the pads feel.
+    lifts = [i for i, name in enumerate(stages) if name == "lift"]
+    assert len(lifts) == 3 and all(stages[i + 1:i + 3] == ["release", "release"] for i in lifts[:2])
+    assert stages.count("pre_lift") == 3 and stages[-4:] == ["pre_lift", "lift", "hold", "done"]
+    assert [e["action"] for e in log] == ["lift", "regrasp", "lift", "regrasp", "lift"]
+    checks = [e for e in log if e.get("check") == "lift"]
+    assert len(checks) == 2 and all(e["pads_pressing"] == 2 and "lift check: 2 pad(s)" in e["reason"] for e in checks)
+    assert corrector.iterations == [0, 1] and status.regrasps == 2 and len(judge.calls) == 3
+    np.testing.assert_allclose(status.target.p, target.p + 2 * corrector.step, atol=1e-9)
+    np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
 
 
 def test_prelift_entry_and_config():
@@ -692,9 +730,12 @@ def test_prelift_entry_and_config():
     assert prelift_entry(s) == (0, 1)
     cfg = yaml_load_typed(schema=RefinementConfig, data="tau: 0.6\nmax_iterations: 3\ncorrection_target: state\n")
     assert cfg.tau == 0.6 and cfg.max_iterations == 3 and cfg.correction_target == "state"
-    for bad in (dict(tau=1.5), dict(max_iterations=-1), dict(period=0.0), dict(correction_target="x")):
+    for bad in (dict(tau=1.5), dict(max_iterations=-1), dict(period=0.0), dict(correction_target="x"),
+                dict(lift_check_min_pads=0), dict(lift_check_min_intensity=0.0)):
         with pytest.raises(ValueError):
             RefinementConfig(**bad)
+    s = SequencerStatus(timeline=[("pre_lift", 0.2), ("lift", 0.21), ("release", 0.6)], regrasps=1)
+    assert prelift_entry(s, Mode.LIFT) == (1, 1)
     with pytest.raises(TypeError, match="neither a Judge"):
         GraspRefinement(object(), ShiftCorrector())
 

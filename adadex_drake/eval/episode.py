@@ -193,13 +193,16 @@ def first_grasp_extras(proposer, root_context) -> dict:
 
 
 def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
-    """The closed loop's record: y_k per iteration, the corrections, how many were made, and the errors of
-    its judge and corrector (`GraspRefinement`'s refinement.errors: component, iteration, time, error)."""
+    """The closed loop's record: y_k per iteration, the corrections, how many were made, the lift checks
+    (time, pads pressing, action; ``RefinementConfig.lift_check``) and the errors of its judge and corrector
+    (`GraspRefinement`'s refinement.errors: component, iteration, time, error)."""
     ref = pipeline.refinement
     if ref is None:
         return {}
     rctx = ref.GetMyContextFromRoot(ctx)
-    return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]),
+    checks = [{"time": e["time"], "pads_pressing": e["pads_pressing"], "action": e["action"]}
+              for e in ref.get_log_output_port().Eval(rctx) if e.get("check") == "lift"]
+    return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]), "lift_checks": checks,
             "probabilities": [float(p) for p in ref.get_probabilities_output_port().Eval(rctx)],
             "corrections": [list(map(float, c)) for c in ref.get_corrections_output_port().Eval(rctx)],
             "refinement_errors": list(ref.get_errors_output_port().Eval(rctx))}

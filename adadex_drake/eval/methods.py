@@ -201,10 +201,10 @@ def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
 
 
 # ---- builders ---------------------------------------------------------------------------------------
-def _refinement_config(ctx: MethodContext, final_grasp: str = "last"):
+def _refinement_config(ctx: MethodContext, final_grasp: str = "last", lift_check: bool = False):
     from adadex_drake.systems.grasp_refinement import RefinementConfig
     return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31),
-                            final_grasp=final_grasp)
+                            final_grasp=final_grasp, lift_check=lift_check)
 
 
 def _heuristic_proposer(scenario):
@@ -245,13 +245,14 @@ def _build_no_adaptation(ctx, scenario, name, decoded=True):
                                          scenario if decoded else None))
 
 
-def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last"):
+def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last", lift_check: bool = False):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
-    return GraspRefinement(judge, corrector, _refinement_config(ctx, final_grasp),
+    return GraspRefinement(judge, corrector, _refinement_config(ctx, final_grasp, lift_check),
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
-def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True, switch=False):
+def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True, switch=False,
+                       lift_check=False):
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -265,18 +266,19 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
     if switch:
         from adadex_drake.planning.next_hypothesis import AdaptThenSwitchCorrector, NextHypothesisCorrector
         from adadex_drake.systems.grasp_adapter_system import as_corrector
-        cfg = _refinement_config(ctx, final_grasp)  # the adapter wrapped as GraspRefinement would wrap it
+        cfg = _refinement_config(ctx, final_grasp, lift_check)  # the adapter wrapped as GraspRefinement wraps it
         local = as_corrector(corrector, seed=cfg.seed, correction_target=cfg.correction_target)
         corrector = AdaptThenSwitchCorrector(local, NextHypothesisCorrector(map_grasp_config(ctx)))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
-                       _refinement(scenario, ctx, judge, corrector, final_grasp))
+                       _refinement(scenario, ctx, judge, corrector, final_grasp, lift_check))
 
 
-def _build_hypothesis_switch(ctx, scenario, name):
+def _build_hypothesis_switch(ctx, scenario, name, lift_check=False):
     from adadex_drake.planning.next_hypothesis import NextHypothesisCorrector
     cmap, pose, classifier = (_base_model(ctx, m, name) for m in ("cmap", "pose", "classifier"))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario),
-                       _refinement(scenario, ctx, classifier, NextHypothesisCorrector(map_grasp_config(ctx))))
+                       _refinement(scenario, ctx, classifier, NextHypothesisCorrector(map_grasp_config(ctx)),
+                                   lift_check=lift_check))
 
 
 def _build_resample(ctx, scenario, name):
@@ -399,6 +401,16 @@ def _registry() -> dict[str, MethodSpec]:
                    "later one a re-grasp at the next contact hypothesis (planning.next_hypothesis)",
                    _with_name(_build_adadexgrasp, switch=True), models=("cmap", "pose", "classifier", "adapter"),
                    closed_loop=True),
+        MethodSpec("adadexgrasp-lift-check", "as adadexgrasp, and the pads are watched during the lift: "
+                   "fewer than 2 pressing aborts it (set down, re-grasp at the adapter's correction; "
+                   "RefinementConfig.lift_check)", _with_name(_build_adadexgrasp, lift_check=True),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-switch-lift-check", "as adadexgrasp-switch, with the lift check of "
+                   "adadexgrasp-lift-check", _with_name(_build_hypothesis_switch, lift_check=True),
+                   models=("cmap", "pose", "classifier"), closed_loop=True),
+        MethodSpec("adadexgrasp-adapt-switch-lift-check", "as adadexgrasp-adapt-switch, with the lift check "
+                   "of adadexgrasp-lift-check", _with_name(_build_adadexgrasp, switch=True, lift_check=True),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("resample-cl", "learned proposer; the classifier triggers a fresh grasp from the generator",
                    _build_resample, models=("cmap", "pose", "classifier"), closed_loop=True,
                    paper=(59, 52, 46), paper_name="UniDexGrasp-CL"),

@@ -6,7 +6,17 @@ At every pre-lift moment of the `GraspSequencer` the refinement judges the grasp
     y_k > tau  or  k == K   ->  LIFT
     otherwise               ->  REGRASP at s_{k+1} = s_k (+) g_phi(P_vt^k, s_k),  k <- k + 1
 
-with tau = 0.5 and K = 5 corrections at most (the paper's supplementary). With ``final_grasp: best`` the
+with tau = 0.5 and K = 5 corrections at most (the paper's supplementary).
+
+With ``lift_check`` (not in the paper) the refinement also watches the pads while the object comes up:
+when fewer than ``lift_check_min_pads`` press (intensity >= ``lift_check_min_intensity``) during the
+lift, the grasp is losing the object; the decision turns to REGRASP, the sequencer aborts the lift (back
+down to the pre-lift pose, release, retreat) and the corrector's next grasp, proposed from the touch at
+the pre-lift moment, is a correction like any other (counted in k; none once K are made). The classifier
+judges the touch before the lift; most failures on real meshes are drops during the lift whose pre-lift
+touch looks like a success's (`docs/closed_loop.md`). A lift the pads carry is not changed at all.
+
+With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
 the commanded grasp of the highest y_i and lifts that (a correction that made the grasp worse in the
 classifier's eyes is undone; ``last``, the paper's rule, lifts whatever the K-th correction gave). The judge and the
@@ -95,6 +105,11 @@ class RefinementConfig:
     final_grasp: str = "last"
     seed: int = 0  # seed of the adapter's sampling (each correction's noise is derived from it and its inputs)
     latch_cloud: bool = True  # keep the object cloud read while the sequencer is IDLE (the cloud at rest)
+    # Watch the pads during the lift; re-grasp when fewer than `lift_check_min_pads` press with at least
+    # `lift_check_min_intensity` (see the module docstring). Off: the paper's loop.
+    lift_check: bool = False
+    lift_check_min_pads: int = 2
+    lift_check_min_intensity: float = 0.05  # 0.5 N at the default 10 N saturation
 
     def __post_init__(self):
         self.validate()
@@ -109,6 +124,11 @@ class RefinementConfig:
             raise ValueError(f"RefinementConfig.period must be > 0, got {self.period}")
         if self.final_grasp not in FINAL_GRASPS:
             raise ValueError(f"RefinementConfig.final_grasp must be one of {FINAL_GRASPS}, got {self.final_grasp!r}")
+        if self.lift_check_min_pads < 1:
+            raise ValueError(f"RefinementConfig.lift_check_min_pads must be >= 1, got {self.lift_check_min_pads}")
+        if not 0.0 < self.lift_check_min_intensity <= 1.0:
+            raise ValueError(f"RefinementConfig.lift_check_min_intensity must lie in (0, 1], got "
+                             f"{self.lift_check_min_intensity}")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -119,6 +139,8 @@ class RefinementMemory:
     """The refinement's abstract state."""
 
     judged_entry: tuple | None = None  # the pre-lift entry last judged (see `prelift_entry`)
+    checked_entry: tuple | None = None  # the lift in which the pads were last found losing the object
+    prelift: "_Shared | None" = None  # the last judged pre-lift observation (VisuoTactileObservation)
     iteration: int = 0  # k: corrections made so far
     probabilities: list = field(default_factory=list)  # y_0, y_1, ...
     corrections: list = field(default_factory=list)  # (28,) Δs of the commanded grasp, in C, per re-grasp
@@ -149,9 +171,20 @@ class _SharedCloud(tuple):
         return self
 
 
-def prelift_entry(status: SequencerStatus) -> tuple:
-    """Identifies one stay of the sequencer in PRE_LIFT: (re-grasps so far, pre-lift stages in the timeline)."""
-    entries = sum(1 for name, *_ in status.timeline if name == Mode.PRE_LIFT.name.lower())
+class _Shared:
+    """A read-only value the memory's clones share (never changed once stored)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+def prelift_entry(status: SequencerStatus, mode: Mode = Mode.PRE_LIFT) -> tuple:
+    """Identifies one stay of the sequencer in PRE_LIFT (or in `mode`, e.g. LIFT): (re-grasps so far, stages
+    of that mode in the timeline)."""
+    entries = sum(1 for name, *_ in status.timeline if name == mode.name.lower())
     return (int(status.regrasps), entries)
 
 
@@ -167,6 +200,21 @@ def _error_entry(component: str, iteration: int, time: float, error: str) -> dic
     """One record of `refinement.errors`: which part failed ("judge", "corrector", "cloud"), at which
     iteration k and simulated time (s), and the error text."""
     return {"component": component, "iteration": int(iteration), "time": float(time), "error": error}
+
+
+def _lifting(memory: RefinementMemory, entry: dict, code: Decision):
+    """The loop's fallback for one log `entry`: a function (reason, component="", error=None) that marks the
+    entry a lift, records a failed part's error in ``memory.errors`` and returns the decision `code`."""
+
+    def lift(reason: str, component: str = "", error: Exception | None = None) -> np.ndarray:
+        entry.update(action="lift", reason=reason)
+        if error is not None:
+            entry["error"] = f"{component}: {type(error).__name__}: {error}"
+            memory.errors.append(_error_entry(component, entry["iteration"], entry["time"],
+                                              f"{type(error).__name__}: {error}"))
+        return _decision_vector(code)
+
+    return lift
 
 
 def _as_state(s) -> HandState:
@@ -204,15 +252,17 @@ class GraspRefinement(VisuoTactileInputs):
         hand.state_estimated: the visuo-tactile observation, world frame (`VisuoTactileInputs`).
     Output ports (zero-order held, updated every ``config.period``):
       decision: (30) [code, s_new (29, world)] for the sequencer's ``decision`` input: code 0 wait, 1 lift,
-        2 re-grasp at s_new (NaN unless re-grasping). WAIT whenever the sequencer is not in PRE_LIFT.
+        2 re-grasp at s_new (NaN unless re-grasping). WAIT whenever the sequencer is not in PRE_LIFT, but
+        for a re-grasp during a lift the pads found losing the object (``lift_check``).
       refinement.iteration: (1) k, corrections made so far (0 .. K).
       refinement.probabilities: AbstractValue list of y_k (floats), one per judgement.
       refinement.corrections: AbstractValue list of (28,) Δs per re-grasp: the change of the commanded
         grasp in C (``target_C.correction_to(new_target_C)``; what the adapter sampled, up to clamping).
       refinement.log: AbstractValue list of dicts, one per judgement: time, iteration k, y, action ("lift" |
         "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W /
-        correction (re-grasps) or error (a failed judgement or
-        correction, which lifts: the loop falls back to the open-loop grasp rather than stopping).
+        correction (re-grasps) or error (a failed judgement or correction, which lifts: the loop falls back
+        to the open-loop grasp rather than stopping). A lift check that found the pads losing the object
+        (``lift_check``) logs an entry with check "lift", y NaN and pads_pressing.
       refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
         ("judge", "corrector", or "cloud" when no cloud could be latched at rest), iteration k, time (s),
         error text. The episode copies them into the trial record: an error is never only a "lift".
@@ -297,14 +347,17 @@ class GraspRefinement(VisuoTactileInputs):
                 if not any(err["component"] == "cloud" for err in memory.errors):
                     memory.errors.append(_error_entry("cloud", memory.iteration, context.get_time(),
                                                       f"no object cloud to latch at rest: {e}"))
-        if mode == Mode.PRE_LIFT:
+        if mode == Mode.PRE_LIFT or (mode == Mode.LIFT and self.config.lift_check):
             if not self._status.HasValue(context):
                 raise RuntimeError("GraspRefinement: input port sequencer.status is not connected")
             status = self._status.Eval(context)
-            entry = prelift_entry(status)
-            if entry != memory.judged_entry:
+            entry = prelift_entry(status, mode)
+            if mode == Mode.PRE_LIFT and entry != memory.judged_entry:
                 memory.judged_entry = entry
                 decision = self._judge(context, status, memory)
+            elif mode == Mode.LIFT and entry != memory.checked_entry:
+                decision = self._watch_lift(context, status, memory, entry)
+            # else: the decision of this entry is held until the sequencer has read it
         else:
             decision = _decision_vector(Decision.WAIT)
         state.get_mutable_discrete_state(self._decision_index).SetFromVector(decision)
@@ -318,13 +371,7 @@ class GraspRefinement(VisuoTactileInputs):
         entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan")}
         memory.log.append(entry)
 
-        def lift(reason: str, component: str = "", error: Exception | None = None) -> np.ndarray:
-            entry.update(action="lift", reason=reason)
-            if error is not None:
-                entry["error"] = f"{component}: {type(error).__name__}: {error}"
-                memory.errors.append(_error_entry(component, k, entry["time"], f"{type(error).__name__}: {error}"))
-            return _decision_vector(Decision.LIFT)
-
+        lift = _lifting(memory, entry, Decision.LIFT)
         try:
             cloud = memory.cloud if memory.cloud is not None else self.read_object_cloud(context)
             obs = self.observation(context, cloud)
@@ -335,6 +382,7 @@ class GraspRefinement(VisuoTactileInputs):
             return lift("cannot judge the grasp: lifting it as it is", "judge", e)
         entry["y"] = y
         memory.probabilities.append(y)
+        memory.prelift = _Shared(obs)
         if memory.returned:
             return lift(f"back at the best-judged grasp (predicted success now {y:.3f})")
         commanded_W = status.target if status.target is not None else state_from_C(obs.state, obs.p_WC)
@@ -350,6 +398,13 @@ class GraspRefinement(VisuoTactileInputs):
                              f"(y {memory.probabilities[best]:.3f})", new_target_W=memory.grasps_W[best].copy())
                 return _decision_vector(Decision.REGRASP, memory.grasps_W[best])
             return lift(f"predicted success {y:.3f} <= tau {cfg.tau} after K = {cfg.max_iterations} corrections")
+        return self._correct(memory, entry, obs, commanded_W, f"predicted success {y:.3f} <= tau {cfg.tau}", lift)
+
+    def _correct(self, memory: RefinementMemory, entry: dict, obs, commanded_W: HandState, reason: str,
+                 lift) -> np.ndarray:
+        """The corrector's next grasp from `obs` (frame C) and the commanded grasp: a REGRASP decision (or
+        `lift` on the corrector's error), recorded in ``memory`` and ``entry``."""
+        k = memory.iteration
         try:
             target_C = state_to_C(commanded_W, obs.p_WC)
             new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C, iteration=k))
@@ -360,6 +415,26 @@ class GraspRefinement(VisuoTactileInputs):
         assert delta.shape == (CORRECTION_DIM,)
         memory.corrections.append(delta)
         memory.iteration = k + 1
-        entry.update(action="regrasp", reason=f"predicted success {y:.3f} <= tau {cfg.tau}",
-                     new_target_W=new_W, correction=delta)
+        entry.update(action="regrasp", reason=reason, new_target_W=new_W, correction=delta)
         return _decision_vector(Decision.REGRASP, new_W)
+
+    def _watch_lift(self, context, status: SequencerStatus, memory: RefinementMemory, lift_entry: tuple) -> np.ndarray:
+        """During a lift (``lift_check``): WAIT while enough pads press (or no correction is left), else a
+        re-grasp (a correction from the pre-lift observation), once per lift."""
+        cfg = self.config
+        k = memory.iteration
+        intensity = np.asarray(self.get_intensity_input_port().Eval(context), dtype=float)
+        pressing = int(np.sum(intensity >= cfg.lift_check_min_intensity))
+        if pressing >= cfg.lift_check_min_pads or k >= cfg.max_iterations:
+            return _decision_vector(Decision.WAIT)
+        memory.checked_entry = lift_entry
+        entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan"), "check": "lift",
+                 "pads_pressing": pressing}
+        memory.log.append(entry)
+
+        keep_lifting = _lifting(memory, entry, Decision.WAIT)  # WAIT: the sequencer's lift goes on
+        what = (f"lift check: {pressing} pad(s) press >= {cfg.lift_check_min_intensity:g} during the lift "
+                f"(need {cfg.lift_check_min_pads})")
+        if memory.prelift is None or status.target is None:
+            return keep_lifting(f"{what}, but no pre-lift observation to correct from")
+        return self._correct(memory, entry, memory.prelift.value, status.target, what, keep_lifting)

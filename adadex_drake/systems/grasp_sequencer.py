@@ -10,6 +10,10 @@ orientation) from where the previous segment ended. At the pre-lift moment it wa
 If the decision port is not connected it lifts at once (open loop). A re-grasp opens the fingers, retreats
 along the palm normal, moves to the new target's IK-checked pre-grasp and approaches again, so the hand
 never sweeps through the object.
+
+During the lift the decision is read too: a re-grasp there (a refinement that watches the pads while the
+object comes up, `RefinementConfig.lift_check`) aborts the lift: the hand goes back down to the pre-lift
+pose, still closed, so an object still in the hand is set down, then it releases and re-grasps as above.
 """
 
 
@@ -130,7 +134,8 @@ class GraspSequencer(LeafSystem):
       target_grasp: s_g (29), world frame: the palm pose and the joints where the fingers meet the object.
       hand.state_estimated: s (29), the measured hand state.
       object.point_cloud: PointCloud (world frame), used to plan the reach against the perceived object.
-      decision: (30) [code, s_new]; optional (unconnected = lift right after settling).
+      decision: (30) [code, s_new]; optional (unconnected = lift right after settling). Read in PRE_LIFT
+        (wait, lift or re-grasp) and during LIFT (re-grasp aborts the lift; other codes are ignored).
     Output ports:
       hand.desired_state: s_d (29), the PD target; zero-order held at `period`.
       sequencer.mode: (1) the Mode as a float.
@@ -271,6 +276,8 @@ class GraspSequencer(LeafSystem):
                 self._start_queue(memory, t, start, self._grasp_segments(memory.planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
+        elif mode == Mode.LIFT and self._abort_requested(context):
+            self._regrasp(context, memory, t, desired, lowered_from=memory.segment_start_state)
         elif memory.segment is not None:
             seg = memory.segment
             u = (t - memory.segment_start_time) / seg.duration
@@ -308,17 +315,33 @@ class GraspSequencer(LeafSystem):
                                                    _Segment(Mode.HOLD, cfg.hold_time, None)])
             return
         if code == Decision.REGRASP:
-            try:
-                target = HandState.from_vector(d[1:]).clamped(self.spec)
-                released = self._kinematics.squeeze_target(desired, -cfg.reach.open_distance)
-                away_W = desired.X_AP().rotation().matrix()[:, 1]
-                retreated = HandState(desired.p + cfg.reach.backoff * away_W, desired.q, released.j)
-                segments = [_Segment(Mode.RELEASE, cfg.release_time, released),
-                            _Segment(Mode.RETREAT, cfg.approach_time, retreated)]
-                segments += self._grasp_segments(memory.planner, retreated, target, memory)
-                memory.status.regrasps += 1
-                self._start_queue(memory, t, desired, segments)
-            except (PlanningError, ValueError) as e:
-                self._fail(memory, t, f"re-grasp planning: {e}")
+            self._regrasp(context, memory, t, desired)
             return
         self._fail(memory, t, f"unknown decision code {code}")
+
+    def _abort_requested(self, context) -> bool:
+        return self._decision.HasValue(context) and int(round(self._decision.Eval(context)[0])) == Decision.REGRASP
+
+    def _regrasp(self, context, memory: _Memory, t: float, desired: HandState, lowered_from: HandState | None = None):
+        """Queues release, retreat and the grasp segments for the decision's target. With `lowered_from` (the
+        pre-lift pose of an aborted lift) the hand first goes back down there, still closed."""
+        cfg = self.config
+        try:
+            target = HandState.from_vector(self._decision.Eval(context)[1:]).clamped(self.spec)
+            start, segments = desired, []
+            if lowered_from is not None:
+                drop = float(desired.p[2] - lowered_from.p[2])
+                lowered = HandState(lowered_from.p, desired.q, desired.j)
+                segments.append(_Segment(Mode.RELEASE, max(cfg.release_time, cfg.lift_time * drop / max(
+                    cfg.lift_height, 1e-9)), lowered))
+                desired = lowered
+            released = self._kinematics.squeeze_target(desired, -cfg.reach.open_distance)
+            away_W = desired.X_AP().rotation().matrix()[:, 1]
+            retreated = HandState(desired.p + cfg.reach.backoff * away_W, desired.q, released.j)
+            segments += [_Segment(Mode.RELEASE, cfg.release_time, released),
+                         _Segment(Mode.RETREAT, cfg.approach_time, retreated)]
+            segments += self._grasp_segments(memory.planner, retreated, target, memory)
+            memory.status.regrasps += 1
+            self._start_queue(memory, t, start, segments)
+        except (PlanningError, ValueError) as e:
+            self._fail(memory, t, f"re-grasp planning: {e}")
