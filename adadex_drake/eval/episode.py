@@ -10,6 +10,7 @@ frame never moves more than 5 cm or turns more than 15 deg from where it was at 
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from pydrake.geometry import Box, Meshcat, Rgba, Sphere
@@ -61,8 +62,12 @@ def _X_PO(station, ctx) -> RigidTransform:
 
 def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: str | None = None,
                 pipeline: GraspPipeline | None = None, criteria: SuccessCriteria | None = None,
-                max_sim_time: float = 20.0, push_test: bool = False, log=print) -> EpisodeResult:
-    """Runs one grasp episode of `scenario` (seeded by `scenario.seed`) and returns its outcome."""
+                max_sim_time: float = 20.0, push_test: bool = False, log=print,
+                observer: Callable | None = None) -> EpisodeResult:
+    """Runs one grasp episode of `scenario` (seeded by `scenario.seed`) and returns its outcome.
+
+    `observer(t, mode, station, station_context)`, if given, is called after every 0.05 s of simulation
+    (t in s, the sequencer's Mode) to read the station's outputs, e.g. to trace the touch during the lift."""
     criteria = criteria or SuccessCriteria()
     wall0 = time.perf_counter()
     pipeline = pipeline or MakeGraspPipeline(scenario, meshcat)
@@ -125,6 +130,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             _draw_probability(meshcat, pipeline, ctx)
         touch = mark_stage(marks, mode, ctx.get_time(), lambda: _X_PO(station, st_ctx), station, st_ctx)
         tactile = touch if touch is not None else tactile
+        if observer is not None:
+            observer(ctx.get_time(), mode, station, st_ctx)
         if mode in (Mode.DONE, Mode.FAILED):
             break
     status = status_port.Eval(seq_ctx)

@@ -402,8 +402,8 @@ def _registry() -> dict[str, MethodSpec]:
                    _with_name(_build_adadexgrasp, switch=True), models=("cmap", "pose", "classifier", "adapter"),
                    closed_loop=True),
         MethodSpec("adadexgrasp-lift-check", "as adadexgrasp, and the pads are watched during the lift: "
-                   "fewer than 2 pressing aborts it (set down, re-grasp at the adapter's correction; "
-                   "RefinementConfig.lift_check)", _with_name(_build_adadexgrasp, lift_check=True),
+                   "when none presses any more the lift is aborted (set down, re-grasp at the adapter's "
+                   "correction; RefinementConfig.lift_check)", _with_name(_build_adadexgrasp, lift_check=True),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-switch-lift-check", "as adadexgrasp-switch, with the lift check of "
                    "adadexgrasp-lift-check", _with_name(_build_hypothesis_switch, lift_check=True),

@@ -108,7 +108,7 @@ class RefinementConfig:
     # Watch the pads during the lift; re-grasp when fewer than `lift_check_min_pads` press with at least
     # `lift_check_min_intensity` (see the module docstring). Off: the paper's loop.
     lift_check: bool = False
-    lift_check_min_pads: int = 2
+    lift_check_min_pads: int = 1  # 1: the alarm is that no pad presses any more
     lift_check_min_intensity: float = 0.05  # 0.5 N at the default 10 N saturation
 
     def __post_init__(self):
