@@ -218,7 +218,8 @@ def test_every_method_is_registered_with_its_name():
              "ablation-object-only", "ablation-no-tactile", "ablation-image", "ablation-no-cmap",
              "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation",
              "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
-             "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch"}
+             "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
+             "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -275,6 +276,9 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     hybrid = build_method("adadexgrasp-adapt-switch", ctx, scenario).refinement.corrector
     assert isinstance(hybrid, AdaptThenSwitchCorrector) and isinstance(hybrid.adapter, AdapterCorrector)
     assert hybrid.adapter.seed == 5  # wrapped with the refinement's seed, as adadexgrasp's adapter is
+    assert not ada.refinement.config.lift_check  # the paper's loop
+    for name in ("adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check"):
+        assert build_method(name, ctx, scenario).refinement.config.lift_check, name
 
 
 # ---- baselines ----------------------------------------------------------------------------------------
