@@ -3,7 +3,7 @@
 The paper's loop judges the touch once, before the lift; on real meshes most failures are drops during the
 lift whose pre-lift touch looks like a success's (docs/closed_loop.md). This reruns the trials of an
 evaluation (a `trials.jsonl[.gz]` of `python -m adadex_drake.evaluate`; the same scenes, seeds and method,
-open loop by default) and records, every 0.05 s of the lift, the palm's rise and the pads pressing at least
+open loop by default) and records, every 0.05 s of the first lift, the palm's rise and the pads pressing at least
 `--min-intensity`; then prints, for successes and failures, how many had fewer than `--min-pads` pressing
 at some point of the lift (what `RefinementConfig.lift_check` watches) and at what palm rise.
 
@@ -42,6 +42,9 @@ def trace_trial(args) -> dict:
     trace, last = [], {}
 
     def observe(t, mode, station, st_ctx):
+        """Samples the first lift only (a closed-loop method may abort it and lift again)."""
+        if last.get("ended"):
+            return
         z = float(station.hand.palm_body.EvalPoseInWorld(station.plant_context(st_ctx)).translation()[2])
         intensity = station.GetOutputPort("tactile.intensity").Eval(st_ctx)
         if mode == Mode.LIFT:
@@ -49,7 +52,9 @@ def trace_trial(args) -> dict:
                 trace.append([0.0, last.get("pads", intensity.tolist())])  # the touch just before the lift
                 last["z0"] = last.get("z", z)
             trace.append([z - last["z0"], intensity.tolist()])
-        elif not trace:
+        elif trace:
+            last["ended"] = True
+        else:
             last.update(z=z, pads=intensity.tolist())
 
     result = run_episode(scenario, pipeline=pipeline, log=lambda *a: None, observer=observe)
