@@ -219,7 +219,8 @@ def test_every_method_is_registered_with_its_name():
              "ablation-pair-se3", "ablation-pair-joints", "ablation-dense-tactile", "ablation-no-adaptation",
              "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
              "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
-             "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check"}
+             "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check",
+             "adadexgrasp-look-again", "adadexgrasp-look-again-correct"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -278,7 +279,12 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     assert hybrid.adapter.seed == 5  # wrapped with the refinement's seed, as adadexgrasp's adapter is
     assert not ada.refinement.config.lift_check  # the paper's loop
     for name in ("adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check"):
-        assert build_method(name, ctx, scenario).refinement.config.lift_check, name
+        config = build_method(name, ctx, scenario).refinement.config
+        assert config.lift_check and config.lift_check_regrasp == "correct", name
+    for name, regrasp in (("adadexgrasp-look-again", "look_propose"),
+                          ("adadexgrasp-look-again-correct", "look_correct")):
+        config = build_method(name, ctx, scenario).refinement.config
+        assert config.lift_check and config.lift_check_regrasp == regrasp, name
 
 
 # ---- baselines ----------------------------------------------------------------------------------------

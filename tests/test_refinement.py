@@ -37,6 +37,7 @@ from adadex_drake.systems.grasp_classifier_system import GraspClassifierSystem
 from adadex_drake.systems.grasp_pose_generator import GraspPoseGeneratorSystem, LearnedGraspProposer
 from adadex_drake.systems.grasp_refinement import Corrector, GraspRefinement, Judge, RefinementConfig, prelift_entry
 from adadex_drake.systems.grasp_sequencer import Decision, GraspSequencer, Mode, SequencerStatus
+from adadex_drake.systems.heuristic_proposer_system import HeuristicGraspProposerSystem
 from adadex_drake.systems.object_frame import (
     cloud_frame,
     contact_points_to_C,
@@ -649,20 +650,22 @@ FAST_SEQUENCER = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_ti
                                  release_time=0.05, lift_time=0.1, hold_time=0.1)
 
 
-def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float):
+def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, moved: tuple | None = None):
     """GraspRefinement <-> GraspSequencer (IK planning against a box cloud), without physics: the measured
     state is held at the start pose (the sequencer reads it only to start) and the touch is `touch`'s (two
-    pads pressing). Returns (sequencer status, refinement log, commanded hand state at t_end, first target)."""
+    pads pressing); the heuristic proposer's grasp on the cloud is the target. `moved` (t, f): from time t
+    the object's cloud is f(xyz, rgb) -> (xyz, rgb), as after a drop. Returns (sequencer status, refinement
+    log, commanded hand state at t_end, first target)."""
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
     builder = DiagramBuilder()
     seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=FAST_SEQUENCER))
     ref = builder.AddSystem(GraspRefinement(judge, corrector, config, mapping_radius=RADIUS))
-    cloud = builder.AddSystem(ConstantValueSource(AbstractValue.Make(numpy_to_point_cloud(xyz, rgb))))
-    builder.Connect(builder.AddSystem(ConstantVectorSource(target.to_vector())).get_output_port(),
-                    seq.get_target_input_port())
-    builder.Connect(cloud.get_output_port(), seq.get_point_cloud_input_port())
-    builder.Connect(cloud.get_output_port(), ref.get_point_cloud_input_port())
+    proposer = builder.AddSystem(HeuristicGraspProposerSystem(table_top_z=0.0))
+    builder.Connect(proposer.get_target_output_port(), seq.get_target_input_port())
+    cloud_in = builder.ExportInput(seq.get_point_cloud_input_port(), "object.point_cloud")
+    builder.ConnectInput(cloud_in, ref.get_point_cloud_input_port())
+    builder.ConnectInput(cloud_in, proposer.get_point_cloud_input_port())
     start = HandState(target.p + [0.0, 0.0, 0.2], target.q, np.zeros(22))
     measured = builder.AddSystem(ConstantVectorSource(start.to_vector()))
     builder.Connect(measured.get_output_port(), seq.get_measured_state_input_port())
@@ -674,6 +677,11 @@ def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float):
     diagram = builder.Build()
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
+    cloud = diagram.GetInputPort("object.point_cloud")
+    cloud.FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    if moved is not None:
+        sim.AdvanceTo(moved[0])
+        cloud.FixValue(ctx, numpy_to_point_cloud(*moved[1](xyz, rgb)))
     sim.AdvanceTo(t_end)
     sctx = seq.GetMyContextFromRoot(ctx)
     status = seq.get_status_output_port().Eval(sctx)
@@ -725,15 +733,61 @@ def test_lift_check_aborts_a_lift_the_pads_lose_and_counts_the_corrections():
     np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
 
 
+MOVED_AT = 1.2  # s
+
+
+@pytest.mark.parametrize("regrasp", ["look_propose", "look_correct"])
+def test_lift_check_looks_again_after_a_drop_and_regrasps_where_the_object_is_now(regrasp):
+    judge, corrector = RecordingJudge(0.9), ShiftCorrector(step=(0.0, 0.0, 0.004))
+    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1, lift_check_regrasp=regrasp)
+    offset = np.array([0.03, -0.02, 0.0])  # where the "drop" left the object
+    status, log, desired, target = run_real_loop(judge, corrector, config, 5.0,
+                                                 moved=(MOVED_AT, lambda xyz, rgb: (xyz + offset, rgb)))
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    stages = [name for name, _ in status.timeline]
+    # Abort: down, open, retreat, to the look position, wait; then REOBSERVE and a grasp planned on the new cloud.
+    i = stages.index("lift")
+    assert stages[i + 1:i + 7] == ["release", "release", "retreat", "retreat", "retreat", "reobserve"], stages
+    assert stages[i + 7] == "reach" and stages[-3:] == ["lift", "hold", "done"] and status.regrasps == 1
+    assert status.timeline[i][1] < MOVED_AT < status.timeline[i + 6][1]  # moved while the hand was away
+    actions = [(e.get("check"), e["action"]) for e in log]
+    second = "propose" if regrasp == "look_propose" else "regrasp"
+    assert actions == [(None, "lift"), ("lift", "look_again"), ("look", second), (None, "lift")], actions
+    # Frame C follows the new cloud: the re-grasp sits where the object is now (the proposer's grasp on the moved
+    # cloud, or the correction placed in the moved cloud's frame).
+    expected = target.p + offset + (corrector.step if regrasp == "look_correct" else 0.0)
+    np.testing.assert_allclose(status.target.p, expected, atol=1e-6)
+    # The judgement after the look reads the cloud seen after the drop: frame C at its centroid.
+    xyz = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])[0]
+    start_p = target.p + [0.0, 0.0, 0.2]  # the measured state run_real_loop holds
+    np.testing.assert_allclose(judge.calls[0][2].p, start_p - xyz.mean(axis=0), atol=1e-9)
+    np.testing.assert_allclose(judge.calls[1][2].p, start_p - xyz.mean(axis=0) - offset, atol=1e-9)
+    assert len(judge.calls) == 2
+
+
+def test_no_cloud_after_a_drop_fails_the_regrasp_with_its_reason():
+    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, lift_check_regrasp="look_correct")
+    status, log, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), config, 3.0,
+                                      moved=(MOVED_AT, lambda xyz, rgb: (xyz[:0], rgb[:0])))
+    assert status.mode == Mode.FAILED and "re-grasp planning after the drop" in status.failure, status.failure
+    assert [e["action"] for e in log][-2:] == ["look_again", "propose"]  # no frame to place a correction in
+    assert log[-1]["reason"] == "no cloud after the drop"
+
+
 def test_prelift_entry_and_config():
     s = SequencerStatus(timeline=[("settle", 0.1), ("pre_lift", 0.2)], regrasps=0)
     assert prelift_entry(s) == (0, 1)
     cfg = yaml_load_typed(schema=RefinementConfig, data="tau: 0.6\nmax_iterations: 3\ncorrection_target: state\n")
     assert cfg.tau == 0.6 and cfg.max_iterations == 3 and cfg.correction_target == "state"
     for bad in (dict(tau=1.5), dict(max_iterations=-1), dict(period=0.0), dict(correction_target="x"),
-                dict(lift_check_min_pads=0), dict(lift_check_min_intensity=0.0)):
+                dict(lift_check_min_pads=0), dict(lift_check_min_intensity=0.0), dict(lift_check_regrasp="look")):
         with pytest.raises(ValueError):
             RefinementConfig(**bad)
+    for bad in (dict(look_time=0.0), dict(look_position=[0.0, 0.45])):
+        with pytest.raises(ValueError, match="look_"):
+            SequencerConfig(**bad)
+    from adadex_drake.eval.episode import PARK_POSITION_W
+    np.testing.assert_array_equal(SequencerConfig().look_position, PARK_POSITION_W)  # out of the cameras' view
     s = SequencerStatus(timeline=[("pre_lift", 0.2), ("lift", 0.21), ("release", 0.6)], regrasps=1)
     assert prelift_entry(s, Mode.LIFT) == (1, 1)
     with pytest.raises(TypeError, match="neither a Judge"):

@@ -50,6 +50,10 @@ class SequencerConfig:
     # grasp target touches, so the PD presses: ~2 cm is ~0.3 rad at the finger joints, i.e. ~1 Nm with
     # kp 3-4 Nm/rad, ~10 N at a fingertip, bounded by the effort limits.
     squeeze_depth: float = 0.02
+    # After a dropped lift (Decision.LOOK_AGAIN) the palm goes here (world, m: the episode's park position,
+    # from which the cameras see the object unoccluded) and waits `look_time` for the object to come to rest.
+    look_position: list[float] = field(default_factory=lambda: [0.0, 0.45, 0.45])
+    look_time: float = 0.5
     reach: ReachConfig = field(default_factory=ReachConfig)
 
     def __post_init__(self):
@@ -59,6 +63,10 @@ class SequencerConfig:
         for name in ("period", "approach_time", "close_time", "lift_time", "hold_time"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"SequencerConfig.{name} must be > 0")
+        if len(self.look_position) != 3:
+            raise ValueError(f"SequencerConfig.look_position must be (x, y, z), got {self.look_position}")
+        if self.look_time <= 0:
+            raise ValueError("SequencerConfig.look_time must be > 0")
         if self.lift_height < 0:
             raise ValueError("SequencerConfig.lift_height must be >= 0")
         self.reach.validate()

@@ -20,6 +20,7 @@ from pydrake.multibody.plant import ExternallyAppliedSpatialForce
 from pydrake.systems.analysis import Simulator
 
 from adadex_drake.config.scenario import Scenario
+from adadex_drake.config.sequencer import SequencerConfig
 from adadex_drake.diagrams.pipeline import GraspPipeline, MakeGraspPipeline
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, object_lost_reason, pose_change
 from adadex_drake.hand.model import chart_along, chart_centred_on, chart_covers
@@ -42,17 +43,22 @@ class EpisodeResult:
     timeline: list  # [(stage, t_start)]
     tactile_force: np.ndarray  # (6,) N at the pre-lift moment
     tactile_intensity: np.ndarray  # (6,)
-    object_rise: float  # m
+    object_rise: float  # m, the object's height at the end over its height at the start (the success criterion)
     slip: float  # m, in the palm frame during the hold
     sim_time: float  # s
     wall_time: float  # s
     target: HandState | None = None
+    # extras: build and simulation wall times (s), rise_last_lift (m: the height at the end over the height
+    # when the last pre-lift or lift was first polled, <= 2 mm into that lift; differs from object_rise
+    # when a re-grasp moved the object), the proposer's and the closed loop's records.
     extras: dict = field(default_factory=dict)
 
 
 # Park the hand far to the side of the table, outside the cameras' crop box and lines of sight, while the
 # cameras take the first point cloud.
-PARK_POSITION_W = np.array([0.0, 0.45, 0.45])
+# The hand's park position at an episode's start (world, m), out of the cameras' view of the object: the
+# sequencer's default look position after a dropped lift.
+PARK_POSITION_W = np.array(SequencerConfig().look_position)
 
 
 def _X_PO(station, ctx) -> RigidTransform:
@@ -112,6 +118,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     drawn_prelifts = 0
     regrasps_seen = 0
     off_table = ""
+    lift_start_z, last_mode = None, None  # the object's height when the last pre-lift / lift was first polled
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
         off_table = object_lost_reason(station.object_pose(st_ctx).translation(), station.object_velocity(st_ctx),
@@ -128,6 +135,9 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             drawn_prelifts = prelifts  # every iteration of the closed loop: P_vt and the classifier's y_k
             _draw_touch(meshcat, station, st_ctx, scenario)
             _draw_probability(meshcat, pipeline, ctx)
+        if mode in (Mode.PRE_LIFT, Mode.LIFT) and last_mode not in (Mode.PRE_LIFT, Mode.LIFT):
+            lift_start_z = float(station.object_pose(st_ctx).translation()[2])
+        last_mode = mode
         touch = mark_stage(marks, mode, ctx.get_time(), lambda: _X_PO(station, st_ctx), station, st_ctx)
         tactile = touch if touch is not None else tactile
         if observer is not None:
@@ -159,6 +169,8 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                          tactile_force=tactile[0], tactile_intensity=tactile[1], object_rise=rise,
                          slip=slip, sim_time=ctx.get_time(), wall_time=time.perf_counter() - wall0,
                          target=target, extras={"build_time": build_time, "sim_wall_time": sim_wall,
+                                                "rise_last_lift": (None if lift_start_z is None else
+                                                                   float(X_WO.translation()[2] - lift_start_z)),
                                                 "proposer_error": proposer_error,
                                                 **first_grasp,
                                                 **refinement_extras(pipeline, ctx)})

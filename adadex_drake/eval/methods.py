@@ -201,10 +201,11 @@ def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
 
 
 # ---- builders ---------------------------------------------------------------------------------------
-def _refinement_config(ctx: MethodContext, final_grasp: str = "last", lift_check: bool = False):
+def _refinement_config(ctx: MethodContext, final_grasp: str = "last", lift_check: bool = False,
+                       lift_check_regrasp: str = "correct"):
     from adadex_drake.systems.grasp_refinement import RefinementConfig
     return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31),
-                            final_grasp=final_grasp, lift_check=lift_check)
+                            final_grasp=final_grasp, lift_check=lift_check, lift_check_regrasp=lift_check_regrasp)
 
 
 def _heuristic_proposer(scenario):
@@ -245,14 +246,15 @@ def _build_no_adaptation(ctx, scenario, name, decoded=True):
                                          scenario if decoded else None))
 
 
-def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last", lift_check: bool = False):
+def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last", lift_check: bool = False,
+                lift_check_regrasp: str = "correct"):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
-    return GraspRefinement(judge, corrector, _refinement_config(ctx, final_grasp, lift_check),
+    return GraspRefinement(judge, corrector, _refinement_config(ctx, final_grasp, lift_check, lift_check_regrasp),
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
 def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True, switch=False,
-                       lift_check=False):
+                       lift_check=False, lift_check_regrasp="correct"):
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -270,7 +272,7 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
         local = as_corrector(corrector, seed=cfg.seed, correction_target=cfg.correction_target)
         corrector = AdaptThenSwitchCorrector(local, NextHypothesisCorrector(map_grasp_config(ctx)))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
-                       _refinement(scenario, ctx, judge, corrector, final_grasp, lift_check))
+                       _refinement(scenario, ctx, judge, corrector, final_grasp, lift_check, lift_check_regrasp))
 
 
 def _build_hypothesis_switch(ctx, scenario, name, lift_check=False):
@@ -404,6 +406,15 @@ def _registry() -> dict[str, MethodSpec]:
         MethodSpec("adadexgrasp-lift-check", "as adadexgrasp, and the pads are watched during the lift: "
                    "when none presses any more the lift is aborted (set down, re-grasp at the adapter's "
                    "correction; RefinementConfig.lift_check)", _with_name(_build_adadexgrasp, lift_check=True),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "
+                   "the cameras' view, the object is seen again where the drop left it, and the re-grasp is "
+                   "the proposer's grasp on that cloud (RefinementConfig.lift_check_regrasp look_propose)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_propose"),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-look-again-correct", "as adadexgrasp-look-again, the re-grasp the adapter's "
+                   "correction from the pre-lift touch placed in the new cloud's frame (look_correct)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct"),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-switch-lift-check", "as adadexgrasp-switch, with the lift check of "
                    "adadexgrasp-lift-check", _with_name(_build_hypothesis_switch, lift_check=True),

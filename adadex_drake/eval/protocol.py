@@ -158,7 +158,8 @@ def episode_record(rec: dict, result, scenario, *, closed_loop: bool, wall0: flo
         fingers_in_contact=int(touching[:5].sum()),
         mean_intensity=float(intensity[touching].mean()) if touching.any() else 0.0,
         mean_intensity_all=float(intensity.mean()),
-        object_rise=result.object_rise, slip=result.slip, sim_time=result.sim_time,
+        object_rise=result.object_rise, rise_last_lift=ex.get("rise_last_lift"), slip=result.slip,
+        sim_time=result.sim_time,
         wall_time=time.perf_counter() - wall0, episode_wall_time=result.wall_time,
         sim_wall_time=ex.get("sim_wall_time"),
         target=result.target.to_vector() if result.target is not None else None)

@@ -15,6 +15,12 @@ down to the pre-lift pose, release, retreat) and the corrector's next grasp, pro
 the pre-lift moment, is a correction like any other (counted in k; none once K are made). The classifier
 judges the touch before the lift; most failures on real meshes are drops during the lift whose pre-lift
 touch looks like a success's (`docs/closed_loop.md`). A lift the pads carry is not changed at all.
+A drop moves the object (2-13 cm and up to half a turn on the development meshes), so the cloud latched
+at rest no longer shows it. With ``lift_check_regrasp`` "look_propose" or "look_correct" the alarm decides
+LOOK_AGAIN instead: the sequencer sets the object down, takes the hand out of the cameras' view and waits
+in REOBSERVE; there the refinement latches the cloud it sees now (the frame C of every later judgement)
+and decides PROPOSE (the proposer's first grasp on that cloud) or REGRASP at the corrector's proposal from
+the pre-lift touch, placed in the new cloud's frame C. Either counts in k.
 
 With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
@@ -61,7 +67,7 @@ from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.systems.grasp_adapter_system import CORRECTION_TARGETS, as_corrector
 from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs, as_judge
 from adadex_drake.systems.grasp_sequencer import Decision, Mode, SequencerStatus
-from adadex_drake.systems.object_frame import state_from_C, state_to_C
+from adadex_drake.systems.object_frame import cloud_frame, state_from_C, state_to_C
 
 __all__ = ["Corrector", "GraspRefinement", "Judge", "RefinementConfig", "RefinementMemory", "prelift_entry"]
 
@@ -88,6 +94,7 @@ class Corrector(Protocol):
 
 
 FINAL_GRASPS = ("last", "best")
+LIFT_CHECK_REGRASPS = ("correct", "look_propose", "look_correct")
 
 
 @dataclass
@@ -110,6 +117,10 @@ class RefinementConfig:
     lift_check: bool = False
     lift_check_min_pads: int = 1  # 1: the alarm is that no pad presses any more
     lift_check_min_intensity: float = 0.05  # 0.5 N at the default 10 N saturation
+    # What the alarm re-grasps at: "correct", the corrector's proposal from the pre-lift touch on the cloud
+    # latched at rest; "look_propose" / "look_correct": look again first (see the module docstring), then
+    # the proposer's grasp on the new cloud / the correction placed in the new cloud's frame.
+    lift_check_regrasp: str = "correct"
 
     def __post_init__(self):
         self.validate()
@@ -129,6 +140,9 @@ class RefinementConfig:
         if not 0.0 < self.lift_check_min_intensity <= 1.0:
             raise ValueError(f"RefinementConfig.lift_check_min_intensity must lie in (0, 1], got "
                              f"{self.lift_check_min_intensity}")
+        if self.lift_check_regrasp not in LIFT_CHECK_REGRASPS:
+            raise ValueError(f"RefinementConfig.lift_check_regrasp must be one of {LIFT_CHECK_REGRASPS}, got "
+                             f"{self.lift_check_regrasp!r}")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -140,8 +154,10 @@ class RefinementMemory:
 
     judged_entry: tuple | None = None  # the pre-lift entry last judged (see `prelift_entry`)
     checked_entry: tuple | None = None  # the lift in which the pads were last found losing the object
+    observed_entry: tuple | None = None  # the REOBSERVE stay last decided on
     prelift: "_Shared | None" = None  # the last judged pre-lift observation (VisuoTactileObservation)
-    iteration: int = 0  # k: corrections made so far
+    look_target: "_Shared | None" = None  # the commanded grasp (world) whose lift was dropped, for a look
+    iteration: int = 0  # k: re-grasps decided so far (corrections, and proposals after a look)
     probabilities: list = field(default_factory=list)  # y_0, y_1, ...
     corrections: list = field(default_factory=list)  # (28,) Δs of the commanded grasp, in C, per re-grasp
     log: list = field(default_factory=list)  # one dict per judgement
@@ -202,12 +218,13 @@ def _error_entry(component: str, iteration: int, time: float, error: str) -> dic
     return {"component": component, "iteration": int(iteration), "time": float(time), "error": error}
 
 
-def _lifting(memory: RefinementMemory, entry: dict, code: Decision):
+def _lifting(memory: RefinementMemory, entry: dict, code: Decision, action: str = "lift"):
     """The loop's fallback for one log `entry`: a function (reason, component="", error=None) that marks the
-    entry a lift, records a failed part's error in ``memory.errors`` and returns the decision `code`."""
+    entry's `action` (a lift), records a failed part's error in ``memory.errors`` and returns the decision
+    `code`."""
 
     def lift(reason: str, component: str = "", error: Exception | None = None) -> np.ndarray:
-        entry.update(action="lift", reason=reason)
+        entry.update(action=action, reason=reason)
         if error is not None:
             entry["error"] = f"{component}: {type(error).__name__}: {error}"
             memory.errors.append(_error_entry(component, entry["iteration"], entry["time"],
@@ -252,9 +269,10 @@ class GraspRefinement(VisuoTactileInputs):
         hand.state_estimated: the visuo-tactile observation, world frame (`VisuoTactileInputs`).
     Output ports (zero-order held, updated every ``config.period``):
       decision: (30) [code, s_new (29, world)] for the sequencer's ``decision`` input: code 0 wait, 1 lift,
-        2 re-grasp at s_new (NaN unless re-grasping). WAIT whenever the sequencer is not in PRE_LIFT, but
-        for a re-grasp during a lift the pads found losing the object (``lift_check``).
-      refinement.iteration: (1) k, corrections made so far (0 .. K).
+        2 re-grasp at s_new (NaN unless re-grasping), 3 look again (abort a lift the pads found losing the
+        object, ``lift_check`` with a look), 4 propose (in REOBSERVE: the proposer's grasp on the cloud seen
+        now). WAIT whenever the sequencer is not in PRE_LIFT or REOBSERVE, but for an abort during a lift.
+      refinement.iteration: (1) k, re-grasps decided so far (0 .. K): corrections, and proposals after a look.
       refinement.probabilities: AbstractValue list of y_k (floats), one per judgement.
       refinement.corrections: AbstractValue list of (28,) Δs per re-grasp: the change of the commanded
         grasp in C (``target_C.correction_to(new_target_C)``; what the adapter sampled, up to clamping).
@@ -262,9 +280,11 @@ class GraspRefinement(VisuoTactileInputs):
         "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W /
         correction (re-grasps) or error (a failed judgement or correction, which lifts: the loop falls back
         to the open-loop grasp rather than stopping). A lift check that found the pads losing the object
-        (``lift_check``) logs an entry with check "lift", y NaN and pads_pressing.
+        (``lift_check``) logs an entry with check "lift", y NaN and pads_pressing (action "regrasp", or
+        "look_again"); the decision after a look logs check "look" (action "regrasp" or "propose").
       refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
-        ("judge", "corrector", or "cloud" when no cloud could be latched at rest), iteration k, time (s),
+        ("judge", "corrector", or "cloud" when no cloud could be latched at rest or after a drop), iteration
+        k, time (s),
         error text. The episode copies them into the trial record: an error is never only a "lift".
     """
 
@@ -347,7 +367,7 @@ class GraspRefinement(VisuoTactileInputs):
                 if not any(err["component"] == "cloud" for err in memory.errors):
                     memory.errors.append(_error_entry("cloud", memory.iteration, context.get_time(),
                                                       f"no object cloud to latch at rest: {e}"))
-        if mode == Mode.PRE_LIFT or (mode == Mode.LIFT and self.config.lift_check):
+        if mode in (Mode.PRE_LIFT, Mode.REOBSERVE) or (mode == Mode.LIFT and self.config.lift_check):
             if not self._status.HasValue(context):
                 raise RuntimeError("GraspRefinement: input port sequencer.status is not connected")
             status = self._status.Eval(context)
@@ -357,6 +377,9 @@ class GraspRefinement(VisuoTactileInputs):
                 decision = self._judge(context, status, memory)
             elif mode == Mode.LIFT and entry != memory.checked_entry:
                 decision = self._watch_lift(context, status, memory, entry)
+            elif mode == Mode.REOBSERVE and entry != memory.observed_entry:
+                memory.observed_entry = entry
+                decision = self._after_look(context, status, memory)
             # else: the decision of this entry is held until the sequencer has read it
         else:
             decision = _decision_vector(Decision.WAIT)
@@ -401,14 +424,15 @@ class GraspRefinement(VisuoTactileInputs):
         return self._correct(memory, entry, obs, commanded_W, f"predicted success {y:.3f} <= tau {cfg.tau}", lift)
 
     def _correct(self, memory: RefinementMemory, entry: dict, obs, commanded_W: HandState, reason: str,
-                 lift) -> np.ndarray:
+                 lift, p_WC_new: np.ndarray | None = None) -> np.ndarray:
         """The corrector's next grasp from `obs` (frame C) and the commanded grasp: a REGRASP decision (or
-        `lift` on the corrector's error), recorded in ``memory`` and ``entry``."""
+        `lift` on the corrector's error), recorded in ``memory`` and ``entry``. With `p_WC_new` (m, world:
+        the centroid of a cloud seen after a drop) the new grasp is placed in that frame C instead of obs's."""
         k = memory.iteration
         try:
             target_C = state_to_C(commanded_W, obs.p_WC)
             new_C = _as_state(self.corrector.propose(obs.p_vt, obs.hand_cloud, obs.state, target_C, iteration=k))
-            new_W = state_from_C(new_C, obs.p_WC).to_vector()
+            new_W = state_from_C(new_C, obs.p_WC if p_WC_new is None else p_WC_new).to_vector()
             delta = target_C.correction_to(new_C)
         except Exception as e:  # likewise for the corrector
             return lift("cannot correct the grasp: lifting it as it is", "corrector", e)
@@ -437,4 +461,31 @@ class GraspRefinement(VisuoTactileInputs):
                 f"(need {cfg.lift_check_min_pads})")
         if memory.prelift is None or status.target is None:
             return keep_lifting(f"{what}, but no pre-lift observation to correct from")
+        if cfg.lift_check_regrasp != "correct":
+            memory.look_target = _Shared(status.target)
+            entry.update(action="look_again", reason=f"{what}: set it down and look again")
+            return _decision_vector(Decision.LOOK_AGAIN)
         return self._correct(memory, entry, memory.prelift.value, status.target, what, keep_lifting)
+
+    def _after_look(self, context, status: SequencerStatus, memory: RefinementMemory) -> np.ndarray:
+        """In REOBSERVE (after LOOK_AGAIN): latches the cloud seen now and decides the re-grasp (PROPOSE, or
+        REGRASP at the correction from the pre-lift touch placed in the new cloud's frame C)."""
+        k = memory.iteration
+        entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan"), "check": "look"}
+        memory.log.append(entry)
+        try:
+            memory.cloud = _SharedCloud(self.read_object_cloud(context))
+        except ValueError as e:  # the sequencer's planning on that cloud fails too, and records why
+            memory.errors.append(_error_entry("cloud", k, entry["time"], f"no object cloud after the drop: {e}"))
+            memory.iteration = k + 1
+            entry.update(action="propose", reason="no cloud after the drop")
+            return _decision_vector(Decision.PROPOSE)
+        fallback = _lifting(memory, entry, Decision.PROPOSE, action="propose")
+        if self.config.lift_check_regrasp == "look_propose":
+            memory.iteration = k + 1
+            return fallback("looked again after the drop: the proposer's grasp on the new cloud")
+        decision = self._correct(memory, entry, memory.prelift.value, memory.look_target.value,
+                                 "looked again after the drop: the correction in the new cloud's frame", fallback,
+                                 p_WC_new=cloud_frame(memory.cloud[0]))
+        memory.iteration = k + 1  # also when the corrector failed and the proposer's grasp is taken
+        return decision

@@ -14,6 +14,11 @@ never sweeps through the object.
 During the lift the decision is read too: a re-grasp there (a refinement that watches the pads while the
 object comes up, `RefinementConfig.lift_check`) aborts the lift: the hand goes back down to the pre-lift
 pose, still closed, so an object still in the hand is set down, then it releases and re-grasps as above.
+LOOK_AGAIN aborts the lift the same way, but after the retreat the hand goes to
+``SequencerConfig.look_position`` (out of the cameras' view of the object), waits ``look_time`` for the
+dropped object to come to rest and enters REOBSERVE, where it waits for a decision on the cloud seen now:
+REGRASP at s_new, or PROPOSE (the `target_grasp` input, which the proposer recomputes from that cloud).
+Either is planned with a new reach planner built on that cloud. Unconnected, REOBSERVE proposes.
 """
 
 
@@ -48,12 +53,15 @@ class Mode(enum.IntEnum):
     HOLD = 9
     DONE = 10
     FAILED = 11
+    REOBSERVE = 12  # after a dropped lift: the hand out of view, waiting for a grasp on the cloud seen now
 
 
 class Decision(enum.IntEnum):
     WAIT = 0
     LIFT = 1
-    REGRASP = 2
+    REGRASP = 2  # at s_new (PRE_LIFT, LIFT: abort first, REOBSERVE)
+    LOOK_AGAIN = 3  # LIFT only: abort, set down, go out of view and enter REOBSERVE
+    PROPOSE = 4  # REOBSERVE only: re-grasp at the proposer's grasp for the cloud seen now
 
 
 @dataclass(frozen=True)
@@ -135,7 +143,8 @@ class GraspSequencer(LeafSystem):
       hand.state_estimated: s (29), the measured hand state.
       object.point_cloud: PointCloud (world frame), used to plan the reach against the perceived object.
       decision: (30) [code, s_new]; optional (unconnected = lift right after settling). Read in PRE_LIFT
-        (wait, lift or re-grasp) and during LIFT (re-grasp aborts the lift; other codes are ignored).
+        (wait, lift or re-grasp), during LIFT (re-grasp or look again abort the lift; other codes are
+        ignored) and in REOBSERVE (wait, re-grasp at s_new, or propose).
     Output ports:
       hand.desired_state: s_d (29), the PD target; zero-order held at `period`.
       sequencer.mode: (1) the Mode as a float.
@@ -276,8 +285,10 @@ class GraspSequencer(LeafSystem):
                 self._start_queue(memory, t, start, self._grasp_segments(memory.planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
-        elif mode == Mode.LIFT and self._abort_requested(context):
+        elif mode == Mode.LIFT and self._abort_requested(context) == Decision.REGRASP:
             self._regrasp(context, memory, t, desired, lowered_from=memory.segment_start_state)
+        elif mode == Mode.LIFT and self._abort_requested(context) == Decision.LOOK_AGAIN:
+            self._look_again(memory, t, desired, lowered_from=memory.segment_start_state)
         elif memory.segment is not None:
             seg = memory.segment
             u = (t - memory.segment_start_time) / seg.duration
@@ -289,6 +300,8 @@ class GraspSequencer(LeafSystem):
                     self._segments_done(memory, t, desired)
         elif mode == Mode.PRE_LIFT:
             self._decide(context, memory, t, desired)
+        elif mode == Mode.REOBSERVE:
+            self._decide_after_look(context, memory, t, desired)
 
         state.get_mutable_discrete_state(self._desired_index).SetFromVector(desired.to_vector())
         state.get_mutable_abstract_state(self._memory_index).set_value(memory)
@@ -299,14 +312,19 @@ class GraspSequencer(LeafSystem):
             self._enter(memory, Mode.PRE_LIFT, t)
         elif last == Mode.HOLD.name.lower():
             self._enter(memory, Mode.DONE, t)
+        elif last == Mode.RETREAT.name.lower():  # only a look-again queue ends retreated
+            self._enter(memory, Mode.REOBSERVE, t)
+
+    def _read_decision(self, context, unconnected: Decision) -> tuple[np.ndarray | None, int]:
+        """(the decision vector, its code); (None, `unconnected`) when the decision port is not connected."""
+        if not self._decision.HasValue(context):
+            return None, unconnected
+        d = self._decision.Eval(context)
+        return d, int(round(d[0]))
 
     def _decide(self, context, memory: _Memory, t: float, desired: HandState):
         cfg = self.config
-        if self._decision.HasValue(context):
-            d = self._decision.Eval(context)
-            code = int(round(d[0]))
-        else:
-            d, code = None, Decision.LIFT
+        _, code = self._read_decision(context, Decision.LIFT)
         if code == Decision.WAIT:
             return
         if code == Decision.LIFT:
@@ -319,29 +337,68 @@ class GraspSequencer(LeafSystem):
             return
         self._fail(memory, t, f"unknown decision code {code}")
 
-    def _abort_requested(self, context) -> bool:
-        return self._decision.HasValue(context) and int(round(self._decision.Eval(context)[0])) == Decision.REGRASP
+    def _abort_requested(self, context) -> Decision | None:
+        """REGRASP or LOOK_AGAIN when the decision asks to abort the lift, else None."""
+        _, code = self._read_decision(context, Decision.WAIT)
+        return Decision(code) if code in (Decision.REGRASP, Decision.LOOK_AGAIN) else None
+
+    def _release_segments(self, desired: HandState, lowered_from: HandState | None) -> tuple[list, HandState]:
+        """Release and retreat from the commanded grasp `desired`: (segments, the retreated state). With
+        `lowered_from` (the pre-lift pose of an aborted lift) the hand first goes back down there, still closed."""
+        cfg = self.config
+        segments = []
+        if lowered_from is not None:
+            drop = float(desired.p[2] - lowered_from.p[2])
+            lowered = HandState(lowered_from.p, desired.q, desired.j)
+            segments.append(_Segment(Mode.RELEASE, max(cfg.release_time, cfg.lift_time * drop / max(
+                cfg.lift_height, 1e-9)), lowered))
+            desired = lowered
+        released = self._kinematics.squeeze_target(desired, -cfg.reach.open_distance)
+        away_W = desired.X_AP().rotation().matrix()[:, 1]
+        retreated = HandState(desired.p + cfg.reach.backoff * away_W, desired.q, released.j)
+        segments += [_Segment(Mode.RELEASE, cfg.release_time, released),
+                     _Segment(Mode.RETREAT, cfg.approach_time, retreated)]
+        return segments, retreated
 
     def _regrasp(self, context, memory: _Memory, t: float, desired: HandState, lowered_from: HandState | None = None):
-        """Queues release, retreat and the grasp segments for the decision's target. With `lowered_from` (the
-        pre-lift pose of an aborted lift) the hand first goes back down there, still closed."""
-        cfg = self.config
+        """Queues release, retreat and the grasp segments for the decision's target (see `_release_segments`)."""
         try:
             target = HandState.from_vector(self._decision.Eval(context)[1:]).clamped(self.spec)
-            start, segments = desired, []
-            if lowered_from is not None:
-                drop = float(desired.p[2] - lowered_from.p[2])
-                lowered = HandState(lowered_from.p, desired.q, desired.j)
-                segments.append(_Segment(Mode.RELEASE, max(cfg.release_time, cfg.lift_time * drop / max(
-                    cfg.lift_height, 1e-9)), lowered))
-                desired = lowered
-            released = self._kinematics.squeeze_target(desired, -cfg.reach.open_distance)
-            away_W = desired.X_AP().rotation().matrix()[:, 1]
-            retreated = HandState(desired.p + cfg.reach.backoff * away_W, desired.q, released.j)
-            segments += [_Segment(Mode.RELEASE, cfg.release_time, released),
-                         _Segment(Mode.RETREAT, cfg.approach_time, retreated)]
+            segments, retreated = self._release_segments(desired, lowered_from)
             segments += self._grasp_segments(memory.planner, retreated, target, memory)
             memory.status.regrasps += 1
-            self._start_queue(memory, t, start, segments)
+            self._start_queue(memory, t, desired, segments)
         except (PlanningError, ValueError) as e:
             self._fail(memory, t, f"re-grasp planning: {e}")
+
+    def _look_again(self, memory: _Memory, t: float, desired: HandState, lowered_from: HandState):
+        """Queues release and retreat, the move to the look position (fingers open, the palm's orientation
+        kept) and the wait there; the queue's end enters REOBSERVE."""
+        cfg = self.config
+        segments, retreated = self._release_segments(desired, lowered_from)
+        away = HandState(np.asarray(cfg.look_position, dtype=float), retreated.q, retreated.j)
+        travel = float(np.linalg.norm(away.p - retreated.p))
+        segments += [_Segment(Mode.RETREAT, max(cfg.min_reach_time, travel / cfg.reach_speed), away),
+                     _Segment(Mode.RETREAT, cfg.look_time, None)]
+        self._start_queue(memory, t, desired, segments)
+
+    def _decide_after_look(self, context, memory: _Memory, t: float, desired: HandState):
+        """In REOBSERVE: plans the decided grasp (s_new, or the proposer's) with a planner built on the cloud
+        seen now; waits on WAIT."""
+        d, code = self._read_decision(context, Decision.PROPOSE)
+        if code == Decision.WAIT:
+            return
+        if code not in (Decision.REGRASP, Decision.PROPOSE):
+            self._fail(memory, t, f"decision code {code} in reobserve (need re-grasp or propose)")
+            return
+        try:
+            vector = d[1:] if code == Decision.REGRASP else self._target.Eval(context)
+            if not np.all(np.isfinite(vector)):
+                raise ValueError("no grasp target for the cloud seen after the drop")
+            target = HandState.from_vector(vector).clamped(self.spec)
+            memory.planner = self._planner_for(context, self._cloud.Eval(context).xyzs().T)
+            segments = self._grasp_segments(memory.planner, desired, target, memory)
+            memory.status.regrasps += 1
+            self._start_queue(memory, t, desired, segments)
+        except (PlanningError, ValueError) as e:
+            self._fail(memory, t, f"re-grasp planning after the drop: {e}")
