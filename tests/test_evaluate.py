@@ -220,7 +220,7 @@ def test_every_method_is_registered_with_its_name():
              "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
              "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
              "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check",
-             "adadexgrasp-look-again", "adadexgrasp-look-again-correct"}
+             "adadexgrasp-look-again", "adadexgrasp-look-again-correct", "adadexgrasp-carry-check"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -284,7 +284,9 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     for name, regrasp in (("adadexgrasp-look-again", "look_propose"),
                           ("adadexgrasp-look-again-correct", "look_correct")):
         config = build_method(name, ctx, scenario).refinement.config
-        assert config.lift_check and config.lift_check_regrasp == regrasp, name
+        assert config.lift_check and config.lift_check_regrasp == regrasp and not config.lift_check_hold, name
+    config = build_method("adadexgrasp-carry-check", ctx, scenario).refinement.config
+    assert config.lift_check and config.lift_check_regrasp == "look_correct" and config.lift_check_hold
 
 
 # ---- baselines ----------------------------------------------------------------------------------------

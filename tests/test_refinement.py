@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -447,12 +448,17 @@ class ScriptedSequencer(LeafSystem):
         state.get_mutable_abstract_state(self._memory).set_value(m)
 
 
-def _tactile_sources(builder, refinement, xyz, *, hand=None, state=None):
+def _tactile_sources(builder, refinement, xyz, *, hand=None, state=None, export_intensity=False):
+    """Constant touch (`touch(xyz)`), hand cloud and measured state; with `export_intensity` the pads'
+    intensity is the diagram's input "tactile.intensity" instead."""
     in_contact, intensity, points = touch(xyz)
+    if export_intensity:
+        builder.ExportInput(refinement.get_intensity_input_port(), "tactile.intensity")
     for port, value in ((refinement.get_in_contact_input_port(), in_contact),
-                        (refinement.get_intensity_input_port(), intensity),
+                        (refinement.get_intensity_input_port(), None if export_intensity else intensity),
                         (refinement.get_contact_points_input_port(), points)):
-        builder.Connect(builder.AddSystem(ConstantVectorSource(value)).get_output_port(), port)
+        if value is not None:
+            builder.Connect(builder.AddSystem(ConstantVectorSource(value)).get_output_port(), port)
     builder.Connect(builder.AddSystem(ConstantValueSource(AbstractValue.Make(
         hand_cloud() if hand is None else hand))).get_output_port(), refinement.get_hand_point_cloud_input_port())
     if state is not False:
@@ -650,11 +656,13 @@ FAST_SEQUENCER = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_ti
                                  release_time=0.05, lift_time=0.1, hold_time=0.1)
 
 
-def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, moved: tuple | None = None):
+def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, moved: tuple | None = None,
+                  pads_lost: tuple | None = None):
     """GraspRefinement <-> GraspSequencer (IK planning against a box cloud), without physics: the measured
     state is held at the start pose (the sequencer reads it only to start) and the touch is `touch`'s (two
     pads pressing); the heuristic proposer's grasp on the cloud is the target. `moved` (t, f): from time t
-    the object's cloud is f(xyz, rgb) -> (xyz, rgb), as after a drop. Returns (sequencer status, refinement
+    the object's cloud is f(xyz, rgb) -> (xyz, rgb), as after a drop. `pads_lost` (t0, t1): no pad presses
+    from t0 to t1. Returns (sequencer status, refinement
     log, commanded hand state at t_end, first target)."""
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
@@ -673,15 +681,22 @@ def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, m
     builder.Connect(seq.get_mode_output_port(), ref.get_mode_input_port())
     builder.Connect(seq.get_status_output_port(), ref.get_status_input_port())
     builder.Connect(ref.get_decision_output_port(), seq.get_decision_input_port())
-    _tactile_sources(builder, ref, xyz, state=False)
+    _tactile_sources(builder, ref, xyz, state=False, export_intensity=True)
     diagram = builder.Build()
     sim = Simulator(diagram)
     ctx = sim.get_mutable_context()
-    cloud = diagram.GetInputPort("object.point_cloud")
+    cloud, intensity = diagram.GetInputPort("object.point_cloud"), diagram.GetInputPort("tactile.intensity")
     cloud.FixValue(ctx, numpy_to_point_cloud(xyz, rgb))
+    intensity.FixValue(ctx, touch(xyz)[1])
+    changes = []
     if moved is not None:
-        sim.AdvanceTo(moved[0])
-        cloud.FixValue(ctx, numpy_to_point_cloud(*moved[1](xyz, rgb)))
+        changes.append((moved[0], lambda: cloud.FixValue(ctx, numpy_to_point_cloud(*moved[1](xyz, rgb)))))
+    if pads_lost is not None:
+        changes += [(pads_lost[0], lambda: intensity.FixValue(ctx, np.zeros(6))),
+                    (pads_lost[1], lambda: intensity.FixValue(ctx, touch(xyz)[1]))]
+    for t, change in sorted(changes, key=lambda c: c[0]):
+        sim.AdvanceTo(t)
+        change()
     sim.AdvanceTo(t_end)
     sctx = seq.GetMyContextFromRoot(ctx)
     status = seq.get_status_output_port().Eval(sctx)
@@ -763,6 +778,28 @@ def test_lift_check_looks_again_after_a_drop_and_regrasps_where_the_object_is_no
     np.testing.assert_allclose(judge.calls[0][2].p, start_p - xyz.mean(axis=0), atol=1e-9)
     np.testing.assert_allclose(judge.calls[1][2].p, start_p - xyz.mean(axis=0) - offset, atol=1e-9)
     assert len(judge.calls) == 2
+
+
+def test_lift_check_hold_watches_the_hold_too():
+    # The pads press through the lift and let go 30 ms into the hold (FAST_SEQUENCER: hold from 0.73 s).
+    lost = (0.76, 1.3)
+    config = RefinementConfig(lift_check=True, lift_check_regrasp="look_correct", lift_check_hold=True)
+    status, log, desired, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), config, 6.0, pads_lost=lost)
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    stages = [name for name, _ in status.timeline]
+    i = stages.index("hold")
+    assert stages[i - 1] == "lift" and stages[i + 1:i + 7] == ["release", "release", "retreat", "retreat", "retreat",
+                                                                "reobserve"], stages
+    assert status.timeline[i][1] < lost[0] < status.timeline[i + 1][1] and status.timeline[i + 6][1] > lost[1]
+    checks = [e for e in log if e.get("check") == "lift"]
+    assert [(e["stage"], e["action"]) for e in checks] == [("hold", "look_again")], checks
+    assert "during the hold" in checks[0]["reason"] and status.regrasps == 1 and stages[-3:] == ["lift", "hold", "done"]
+    # Set down from the hold: the first release goes back to the pre-lift pose, lift_height lower.
+    np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
+    # Without lift_check_hold the same touch changes nothing: the hold is not watched.
+    plain, plain_log, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), dataclasses.replace(
+        config, lift_check_hold=False), 6.0, pads_lost=lost)
+    assert [name for name, _ in plain.timeline][-3:] == ["lift", "hold", "done"] and plain.regrasps == 0
 
 
 def test_no_cloud_after_a_drop_fails_the_regrasp_with_its_reason():

@@ -219,7 +219,7 @@ def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
     if ref is None:
         return {}
     rctx = ref.GetMyContextFromRoot(ctx)
-    checks = [{"time": e["time"], "pads_pressing": e["pads_pressing"], "action": e["action"]}
+    checks = [{"time": e["time"], "stage": e["stage"], "pads_pressing": e["pads_pressing"], "action": e["action"]}
               for e in ref.get_log_output_port().Eval(rctx) if e.get("check") == "lift"]
     return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]), "lift_checks": checks,
             "probabilities": [float(p) for p in ref.get_probabilities_output_port().Eval(rctx)],
@@ -303,15 +303,17 @@ def _draw_probability(meshcat: Meshcat, pipeline: GraspPipeline, ctx) -> None:
 
 
 def mark_stage(marks: dict, mode, t: float, X_PO, station, st_ctx):
-    """Notes the first pre-lift and hold moments as (t, X_PO()) in `marks`; returns the pads' (force,
-    intensity) at the first pre-lift moment, else None."""
+    """Notes the first pre-lift moment and the start of the last hold as (t, X_PO()) in `marks` (a hold the
+    lift check aborts is followed by another; ``marks["mode"]`` keeps the mode of the previous call);
+    returns the pads' (force, intensity) at the first pre-lift moment, else None."""
     touch = None
     if mode in (Mode.PRE_LIFT, Mode.LIFT) and "pre_lift" not in marks:
         marks["pre_lift"] = (t, X_PO())
         touch = (station.GetOutputPort("tactile.force").Eval(st_ctx).copy(),
                  station.GetOutputPort("tactile.intensity").Eval(st_ctx).copy())
-    if mode == Mode.HOLD and "hold" not in marks:
+    if mode == Mode.HOLD and marks.get("mode") != Mode.HOLD:
         marks["hold"] = (t, X_PO())
+    marks["mode"] = mode
     return touch
 
 

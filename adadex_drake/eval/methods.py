@@ -202,10 +202,11 @@ def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
 
 # ---- builders ---------------------------------------------------------------------------------------
 def _refinement_config(ctx: MethodContext, final_grasp: str = "last", lift_check: bool = False,
-                       lift_check_regrasp: str = "correct"):
+                       lift_check_regrasp: str = "correct", lift_check_hold: bool = False):
     from adadex_drake.systems.grasp_refinement import RefinementConfig
     return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31),
-                            final_grasp=final_grasp, lift_check=lift_check, lift_check_regrasp=lift_check_regrasp)
+                            final_grasp=final_grasp, lift_check=lift_check, lift_check_regrasp=lift_check_regrasp,
+                            lift_check_hold=lift_check_hold)
 
 
 def _heuristic_proposer(scenario):
@@ -247,14 +248,15 @@ def _build_no_adaptation(ctx, scenario, name, decoded=True):
 
 
 def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last", lift_check: bool = False,
-                lift_check_regrasp: str = "correct"):
+                lift_check_regrasp: str = "correct", lift_check_hold: bool = False):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
-    return GraspRefinement(judge, corrector, _refinement_config(ctx, final_grasp, lift_check, lift_check_regrasp),
+    return GraspRefinement(judge, corrector,
+                           _refinement_config(ctx, final_grasp, lift_check, lift_check_regrasp, lift_check_hold),
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
 def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True, switch=False,
-                       lift_check=False, lift_check_regrasp="correct"):
+                       lift_check=False, lift_check_regrasp="correct", lift_check_hold=False):
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -272,7 +274,8 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
         local = as_corrector(corrector, seed=cfg.seed, correction_target=cfg.correction_target)
         corrector = AdaptThenSwitchCorrector(local, NextHypothesisCorrector(map_grasp_config(ctx)))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
-                       _refinement(scenario, ctx, judge, corrector, final_grasp, lift_check, lift_check_regrasp))
+                       _refinement(scenario, ctx, judge, corrector, final_grasp, lift_check, lift_check_regrasp,
+                                   lift_check_hold))
 
 
 def _build_hypothesis_switch(ctx, scenario, name, lift_check=False):
@@ -406,6 +409,12 @@ def _registry() -> dict[str, MethodSpec]:
         MethodSpec("adadexgrasp-lift-check", "as adadexgrasp, and the pads are watched during the lift: "
                    "when none presses any more the lift is aborted (set down, re-grasp at the adapter's "
                    "correction; RefinementConfig.lift_check)", _with_name(_build_adadexgrasp, lift_check=True),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-carry-check", "as adadexgrasp-look-again-correct, and the pads are watched "
+                   "through the hold too, where objects slide out after the lift has stopped "
+                   "(RefinementConfig.lift_check_hold)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
+                              lift_check_hold=True),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "
                    "the cameras' view, the object is seen again where the drop left it, and the re-grasp is "

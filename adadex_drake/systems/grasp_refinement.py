@@ -121,6 +121,9 @@ class RefinementConfig:
     # latched at rest; "look_propose" / "look_correct": look again first (see the module docstring), then
     # the proposer's grasp on the new cloud / the correction placed in the new cloud's frame.
     lift_check_regrasp: str = "correct"
+    # Watch the hold too (the object carried at the top for SequencerConfig.hold_time): objects that slide
+    # out after the lift has stopped. Off: the lift only.
+    lift_check_hold: bool = False
 
     def __post_init__(self):
         self.validate()
@@ -153,7 +156,7 @@ class RefinementMemory:
     """The refinement's abstract state."""
 
     judged_entry: tuple | None = None  # the pre-lift entry last judged (see `prelift_entry`)
-    checked_entry: tuple | None = None  # the lift in which the pads were last found losing the object
+    checked_entry: tuple | None = None  # (mode, entry): the lift or hold in which the pads last lost the object
     observed_entry: tuple | None = None  # the REOBSERVE stay last decided on
     prelift: "_Shared | None" = None  # the last judged pre-lift observation (VisuoTactileObservation)
     look_target: "_Shared | None" = None  # the commanded grasp (world) whose lift was dropped, for a look
@@ -271,7 +274,8 @@ class GraspRefinement(VisuoTactileInputs):
       decision: (30) [code, s_new (29, world)] for the sequencer's ``decision`` input: code 0 wait, 1 lift,
         2 re-grasp at s_new (NaN unless re-grasping), 3 look again (abort a lift the pads found losing the
         object, ``lift_check`` with a look), 4 propose (in REOBSERVE: the proposer's grasp on the cloud seen
-        now). WAIT whenever the sequencer is not in PRE_LIFT or REOBSERVE, but for an abort during a lift.
+        now). WAIT whenever the sequencer is not in PRE_LIFT or REOBSERVE, but for an abort during a lift
+        (or a hold, ``lift_check_hold``).
       refinement.iteration: (1) k, re-grasps decided so far (0 .. K): corrections, and proposals after a look.
       refinement.probabilities: AbstractValue list of y_k (floats), one per judgement.
       refinement.corrections: AbstractValue list of (28,) Δs per re-grasp: the change of the commanded
@@ -280,7 +284,8 @@ class GraspRefinement(VisuoTactileInputs):
         "regrasp" | "return": back to the best-judged grasp, ``final_grasp: best``), reason, and new_target_W /
         correction (re-grasps) or error (a failed judgement or correction, which lifts: the loop falls back
         to the open-loop grasp rather than stopping). A lift check that found the pads losing the object
-        (``lift_check``) logs an entry with check "lift", y NaN and pads_pressing (action "regrasp", or
+        (``lift_check``) logs an entry with check "lift", stage ("lift", or "hold" with ``lift_check_hold``),
+        y NaN and pads_pressing (action "regrasp", or
         "look_again"); the decision after a look logs check "look" (action "regrasp" or "propose").
       refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
         ("judge", "corrector", or "cloud" when no cloud could be latched at rest or after a drop), iteration
@@ -367,7 +372,8 @@ class GraspRefinement(VisuoTactileInputs):
                 if not any(err["component"] == "cloud" for err in memory.errors):
                     memory.errors.append(_error_entry("cloud", memory.iteration, context.get_time(),
                                                       f"no object cloud to latch at rest: {e}"))
-        if mode in (Mode.PRE_LIFT, Mode.REOBSERVE) or (mode == Mode.LIFT and self.config.lift_check):
+        watched = (Mode.LIFT, Mode.HOLD) if self.config.lift_check_hold else (Mode.LIFT,)
+        if mode in (Mode.PRE_LIFT, Mode.REOBSERVE) or (mode in watched and self.config.lift_check):
             if not self._status.HasValue(context):
                 raise RuntimeError("GraspRefinement: input port sequencer.status is not connected")
             status = self._status.Eval(context)
@@ -375,8 +381,8 @@ class GraspRefinement(VisuoTactileInputs):
             if mode == Mode.PRE_LIFT and entry != memory.judged_entry:
                 memory.judged_entry = entry
                 decision = self._judge(context, status, memory)
-            elif mode == Mode.LIFT and entry != memory.checked_entry:
-                decision = self._watch_lift(context, status, memory, entry)
+            elif mode in watched and (mode, entry) != memory.checked_entry:
+                decision = self._watch_lift(context, status, memory, (mode, entry))
             elif mode == Mode.REOBSERVE and entry != memory.observed_entry:
                 memory.observed_entry = entry
                 decision = self._after_look(context, status, memory)
@@ -443,8 +449,9 @@ class GraspRefinement(VisuoTactileInputs):
         return _decision_vector(Decision.REGRASP, new_W)
 
     def _watch_lift(self, context, status: SequencerStatus, memory: RefinementMemory, lift_entry: tuple) -> np.ndarray:
-        """During a lift (``lift_check``): WAIT while enough pads press (or no correction is left), else a
-        re-grasp (a correction from the pre-lift observation), once per lift."""
+        """During a lift, or a hold with ``lift_check_hold`` (`lift_entry`: (mode, entry)): WAIT while enough
+        pads press (or no correction is left), else a re-grasp (a correction from the pre-lift observation)
+        or LOOK_AGAIN, once per lift or hold."""
         cfg = self.config
         k = memory.iteration
         intensity = np.asarray(self.get_intensity_input_port().Eval(context), dtype=float)
@@ -452,12 +459,13 @@ class GraspRefinement(VisuoTactileInputs):
         if pressing >= cfg.lift_check_min_pads or k >= cfg.max_iterations:
             return _decision_vector(Decision.WAIT)
         memory.checked_entry = lift_entry
+        stage = lift_entry[0].name.lower()
         entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan"), "check": "lift",
-                 "pads_pressing": pressing}
+                 "stage": stage, "pads_pressing": pressing}
         memory.log.append(entry)
 
         keep_lifting = _lifting(memory, entry, Decision.WAIT)  # WAIT: the sequencer's lift goes on
-        what = (f"lift check: {pressing} pad(s) press >= {cfg.lift_check_min_intensity:g} during the lift "
+        what = (f"lift check: {pressing} pad(s) press >= {cfg.lift_check_min_intensity:g} during the {stage} "
                 f"(need {cfg.lift_check_min_pads})")
         if memory.prelift is None or status.target is None:
             return keep_lifting(f"{what}, but no pre-lift observation to correct from")

@@ -11,7 +11,7 @@ If the decision port is not connected it lifts at once (open loop). A re-grasp o
 along the palm normal, moves to the new target's IK-checked pre-grasp and approaches again, so the hand
 never sweeps through the object.
 
-During the lift the decision is read too: a re-grasp there (a refinement that watches the pads while the
+During the lift and the hold the decision is read too: a re-grasp there (a refinement that watches the pads while the
 object comes up, `RefinementConfig.lift_check`) aborts the lift: the hand goes back down to the pre-lift
 pose, still closed, so an object still in the hand is set down, then it releases and re-grasps as above.
 LOOK_AGAIN aborts the lift the same way, but after the retreat the hand goes to
@@ -143,8 +143,8 @@ class GraspSequencer(LeafSystem):
       hand.state_estimated: s (29), the measured hand state.
       object.point_cloud: PointCloud (world frame), used to plan the reach against the perceived object.
       decision: (30) [code, s_new]; optional (unconnected = lift right after settling). Read in PRE_LIFT
-        (wait, lift or re-grasp), during LIFT (re-grasp or look again abort the lift; other codes are
-        ignored) and in REOBSERVE (wait, re-grasp at s_new, or propose).
+        (wait, lift or re-grasp), during LIFT and HOLD (re-grasp or look again abort the lift; other codes
+        are ignored) and in REOBSERVE (wait, re-grasp at s_new, or propose).
     Output ports:
       hand.desired_state: s_d (29), the PD target; zero-order held at `period`.
       sequencer.mode: (1) the Mode as a float.
@@ -285,10 +285,10 @@ class GraspSequencer(LeafSystem):
                 self._start_queue(memory, t, start, self._grasp_segments(memory.planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
-        elif mode == Mode.LIFT and self._abort_requested(context) == Decision.REGRASP:
-            self._regrasp(context, memory, t, desired, lowered_from=memory.segment_start_state)
-        elif mode == Mode.LIFT and self._abort_requested(context) == Decision.LOOK_AGAIN:
-            self._look_again(memory, t, desired, lowered_from=memory.segment_start_state)
+        elif mode in (Mode.LIFT, Mode.HOLD) and self._abort_requested(context) == Decision.REGRASP:
+            self._regrasp(context, memory, t, desired, lowered_from=self._prelift_pose(memory, desired))
+        elif mode in (Mode.LIFT, Mode.HOLD) and self._abort_requested(context) == Decision.LOOK_AGAIN:
+            self._look_again(memory, t, desired, lowered_from=self._prelift_pose(memory, desired))
         elif memory.segment is not None:
             seg = memory.segment
             u = (t - memory.segment_start_time) / seg.duration
@@ -341,6 +341,13 @@ class GraspSequencer(LeafSystem):
         """REGRASP or LOOK_AGAIN when the decision asks to abort the lift, else None."""
         _, code = self._read_decision(context, Decision.WAIT)
         return Decision(code) if code in (Decision.REGRASP, Decision.LOOK_AGAIN) else None
+
+    def _prelift_pose(self, memory: _Memory, desired: HandState) -> HandState:
+        """The pre-lift pose of the lift or hold in progress: the LIFT segment's start, or the hold's pose
+        `lift_height` lower (the lift only raises the palm)."""
+        if memory.status.mode == Mode.LIFT:
+            return memory.segment_start_state
+        return HandState(desired.p - np.array([0.0, 0.0, self.config.lift_height]), desired.q, desired.j)
 
     def _release_segments(self, desired: HandState, lowered_from: HandState | None) -> tuple[list, HandState]:
         """Release and retreat from the commanded grasp `desired`: (segments, the retreated state). With
