@@ -115,7 +115,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     marks: dict[str, tuple[float, RigidTransform]] = {}
     tactile = (np.zeros(6), np.zeros(6))
     step = 0.05
-    drawn_prelifts = 0
+    drawn_prelifts = drawn_looks = 0
     regrasps_seen = 0
     off_table = ""
     lift_start_z, last_mode = None, None  # the object's height when the last pre-lift / lift was first polled
@@ -131,6 +131,10 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             regrasps_seen = status.regrasps
             recentre_chart_for_regrasp(station, st_ctx, status.pregrasp)
         prelifts = sum(1 for stage, _ in status.timeline if stage == "pre_lift")
+        looks = sum(1 for stage, _ in status.timeline if stage == "reobserve")
+        if meshcat is not None and looks > drawn_looks:
+            drawn_looks = looks  # a second look after a drop (lift_check_regrasp look_*): the cloud seen now
+            draw_cloud(meshcat, station, st_ctx)
         if meshcat is not None and prelifts > drawn_prelifts and mode in (Mode.PRE_LIFT, Mode.LIFT, Mode.RELEASE):
             drawn_prelifts = prelifts  # every iteration of the closed loop: P_vt and the classifier's y_k
             _draw_touch(meshcat, station, st_ctx, scenario)
