@@ -126,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         probs = ", ".join(f"{p:.2f}" for p in result.extras["probabilities"])
         print(f"closed loop: {result.extras['iterations']} correction(s); classifier y_k = [{probs}]")
     for check in result.extras.get("lift_checks", []):  # RefinementConfig.lift_check alarms (none by default)
-        print(f"lift check at {check['time']:.2f} s: {check['pads_pressing']} pad(s) pressing -> {check['action']}")
+        print(f"lift check at {check['time']:.2f} s ({check['stage']}): {check['pads_pressing']} pad(s) pressing "
+              f"-> {check['action']}")
     for err in result.extras.get("refinement_errors", []):  # the loop lifted instead: say why, loudly
         print(f"closed-loop error at iteration {err['iteration']} ({err['time']:.2f} s), {err['component']}: "
               f"{err['error']}", file=sys.stderr)

@@ -797,7 +797,7 @@ def test_lift_check_hold_watches_the_hold_too():
     # Set down from the hold: the first release goes back to the pre-lift pose, lift_height lower.
     np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
     # Without lift_check_hold the same touch changes nothing: the hold is not watched.
-    plain, plain_log, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), dataclasses.replace(
+    plain, _, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), dataclasses.replace(
         config, lift_check_hold=False), 6.0, pads_lost=lost)
     assert [name for name, _ in plain.timeline][-3:] == ["lift", "hold", "done"] and plain.regrasps == 0
 

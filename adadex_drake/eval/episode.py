@@ -118,7 +118,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
     drawn_prelifts = drawn_looks = 0
     regrasps_seen = 0
     off_table = ""
-    lift_start_z, last_mode = None, None  # the object's height when the last pre-lift / lift was first polled
+    lift_start_z = None  # the object's height when the last pre-lift / lift was first polled
     while ctx.get_time() < max_sim_time:
         simulator.AdvanceTo(ctx.get_time() + step)
         off_table = object_lost_reason(station.object_pose(st_ctx).translation(), station.object_velocity(st_ctx),
@@ -131,17 +131,16 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
             regrasps_seen = status.regrasps
             recentre_chart_for_regrasp(station, st_ctx, status.pregrasp)
         prelifts = sum(1 for stage, _ in status.timeline if stage == "pre_lift")
-        looks = sum(1 for stage, _ in status.timeline if stage == "reobserve")
-        if meshcat is not None and looks > drawn_looks:
+        looks = sum(1 for stage, _ in status.timeline if stage == "reobserve") if meshcat is not None else 0
+        if looks > drawn_looks:
             drawn_looks = looks  # a second look after a drop (lift_check_regrasp look_*): the cloud seen now
             draw_cloud(meshcat, station, st_ctx)
         if meshcat is not None and prelifts > drawn_prelifts and mode in (Mode.PRE_LIFT, Mode.LIFT, Mode.RELEASE):
             drawn_prelifts = prelifts  # every iteration of the closed loop: P_vt and the classifier's y_k
             _draw_touch(meshcat, station, st_ctx, scenario)
             _draw_probability(meshcat, pipeline, ctx)
-        if mode in (Mode.PRE_LIFT, Mode.LIFT) and last_mode not in (Mode.PRE_LIFT, Mode.LIFT):
+        if mode in (Mode.PRE_LIFT, Mode.LIFT) and marks.get("mode") not in (Mode.PRE_LIFT, Mode.LIFT):
             lift_start_z = float(station.object_pose(st_ctx).translation()[2])
-        last_mode = mode
         touch = mark_stage(marks, mode, ctx.get_time(), lambda: _X_PO(station, st_ctx), station, st_ctx)
         tactile = touch if touch is not None else tactile
         if observer is not None:

@@ -201,12 +201,11 @@ def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
 
 
 # ---- builders ---------------------------------------------------------------------------------------
-def _refinement_config(ctx: MethodContext, final_grasp: str = "last", lift_check: bool = False,
-                       lift_check_regrasp: str = "correct", lift_check_hold: bool = False):
+def _refinement_config(ctx: MethodContext, **loop):
+    """The method's `RefinementConfig`: the context's tau, K and seed, and `loop`'s fields (final_grasp,
+    lift_check, lift_check_regrasp, lift_check_hold)."""
     from adadex_drake.systems.grasp_refinement import RefinementConfig
-    return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31),
-                            final_grasp=final_grasp, lift_check=lift_check, lift_check_regrasp=lift_check_regrasp,
-                            lift_check_hold=lift_check_hold)
+    return RefinementConfig(tau=ctx.tau, max_iterations=ctx.max_iterations, seed=ctx.seed % (2**31), **loop)
 
 
 def _heuristic_proposer(scenario):
@@ -247,16 +246,14 @@ def _build_no_adaptation(ctx, scenario, name, decoded=True):
                                          scenario if decoded else None))
 
 
-def _refinement(scenario, ctx, judge, corrector, final_grasp: str = "last", lift_check: bool = False,
-                lift_check_regrasp: str = "correct", lift_check_hold: bool = False):
+def _refinement(scenario, ctx, judge, corrector, **loop):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
-    return GraspRefinement(judge, corrector,
-                           _refinement_config(ctx, final_grasp, lift_check, lift_check_regrasp, lift_check_hold),
+    return GraspRefinement(judge, corrector, _refinement_config(ctx, **loop),
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
-def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", decoded=True, switch=False,
-                       lift_check=False, lift_check_regrasp="correct", lift_check_hold=False):
+def _build_adadexgrasp(ctx, scenario, name, ablation=None, decoded=True, switch=False, **loop):
+    """The learned proposer and the classifier + adapter loop; `loop`: `RefinementConfig` fields."""
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -270,12 +267,11 @@ def _build_adadexgrasp(ctx, scenario, name, ablation=None, final_grasp="last", d
     if switch:
         from adadex_drake.planning.next_hypothesis import AdaptThenSwitchCorrector, NextHypothesisCorrector
         from adadex_drake.systems.grasp_adapter_system import as_corrector
-        cfg = _refinement_config(ctx, final_grasp, lift_check)  # the adapter wrapped as GraspRefinement wraps it
+        cfg = _refinement_config(ctx, **loop)  # the adapter wrapped as GraspRefinement wraps it
         local = as_corrector(corrector, seed=cfg.seed, correction_target=cfg.correction_target)
         corrector = AdaptThenSwitchCorrector(local, NextHypothesisCorrector(map_grasp_config(ctx)))
     return MethodParts(_learned_proposer(ctx, cmap, pose, scenario if decoded else None),
-                       _refinement(scenario, ctx, judge, corrector, final_grasp, lift_check, lift_check_regrasp,
-                                   lift_check_hold))
+                       _refinement(scenario, ctx, judge, corrector, **loop))
 
 
 def _build_hypothesis_switch(ctx, scenario, name, lift_check=False):

@@ -159,7 +159,6 @@ class RefinementMemory:
     checked_entry: tuple | None = None  # (mode, entry): the lift or hold in which the pads last lost the object
     observed_entry: tuple | None = None  # the REOBSERVE stay last decided on
     prelift: "_Shared | None" = None  # the last judged pre-lift observation (VisuoTactileObservation)
-    look_target: "_Shared | None" = None  # the commanded grasp (world) whose lift was dropped, for a look
     iteration: int = 0  # k: re-grasps decided so far (corrections, and proposals after a look)
     probabilities: list = field(default_factory=list)  # y_0, y_1, ...
     corrections: list = field(default_factory=list)  # (28,) Δs of the commanded grasp, in C, per re-grasp
@@ -285,12 +284,11 @@ class GraspRefinement(VisuoTactileInputs):
         correction (re-grasps) or error (a failed judgement or correction, which lifts: the loop falls back
         to the open-loop grasp rather than stopping). A lift check that found the pads losing the object
         (``lift_check``) logs an entry with check "lift", stage ("lift", or "hold" with ``lift_check_hold``),
-        y NaN and pads_pressing (action "regrasp", or
-        "look_again"); the decision after a look logs check "look" (action "regrasp" or "propose").
+        y NaN and pads_pressing (action "regrasp", or "look_again"); the decision after a look logs check
+        "look" (action "regrasp" or "propose").
       refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
         ("judge", "corrector", or "cloud" when no cloud could be latched at rest or after a drop), iteration
-        k, time (s),
-        error text. The episode copies them into the trial record: an error is never only a "lift".
+        k, time (s), error text. The episode copies them into the trial record: an error is never only a "lift".
     """
 
     def __init__(self, classifier, adapter, config: RefinementConfig | None = None, *,
@@ -470,7 +468,6 @@ class GraspRefinement(VisuoTactileInputs):
         if memory.prelift is None or status.target is None:
             return keep_lifting(f"{what}, but no pre-lift observation to correct from")
         if cfg.lift_check_regrasp != "correct":
-            memory.look_target = _Shared(status.target)
             entry.update(action="look_again", reason=f"{what}: set it down and look again")
             return _decision_vector(Decision.LOOK_AGAIN)
         return self._correct(memory, entry, memory.prelift.value, status.target, what, keep_lifting)
@@ -492,7 +489,8 @@ class GraspRefinement(VisuoTactileInputs):
         if self.config.lift_check_regrasp == "look_propose":
             memory.iteration = k + 1
             return fallback("looked again after the drop: the proposer's grasp on the new cloud")
-        decision = self._correct(memory, entry, memory.prelift.value, memory.look_target.value,
+        # status.target is still the grasp whose lift was dropped: the look's queue plans no new grasp.
+        decision = self._correct(memory, entry, memory.prelift.value, status.target,
                                  "looked again after the drop: the correction in the new cloud's frame", fallback,
                                  p_WC_new=cloud_frame(memory.cloud[0]))
         memory.iteration = k + 1  # also when the corrector failed and the proposer's grasp is taken

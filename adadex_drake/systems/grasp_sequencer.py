@@ -11,10 +11,10 @@ If the decision port is not connected it lifts at once (open loop). A re-grasp o
 along the palm normal, moves to the new target's IK-checked pre-grasp and approaches again, so the hand
 never sweeps through the object.
 
-During the lift and the hold the decision is read too: a re-grasp there (a refinement that watches the pads while the
-object comes up, `RefinementConfig.lift_check`) aborts the lift: the hand goes back down to the pre-lift
-pose, still closed, so an object still in the hand is set down, then it releases and re-grasps as above.
-LOOK_AGAIN aborts the lift the same way, but after the retreat the hand goes to
+During the lift and the hold the decision is read too: a re-grasp there (a refinement that watches the
+pads while the object is carried, `RefinementConfig.lift_check`) aborts the lift: the hand goes back down
+to the pre-lift pose, still closed, so an object still in the hand is set down, then it releases and
+re-grasps as above. LOOK_AGAIN aborts the lift the same way, but after the retreat the hand goes to
 ``SequencerConfig.look_position`` (out of the cameras' view of the object), waits ``look_time`` for the
 dropped object to come to rest and enters REOBSERVE, where it waits for a decision on the cloud seen now:
 REGRASP at s_new, or PROPOSE (the `target_grasp` input, which the proposer recomputes from that cloud).
@@ -59,8 +59,8 @@ class Mode(enum.IntEnum):
 class Decision(enum.IntEnum):
     WAIT = 0
     LIFT = 1
-    REGRASP = 2  # at s_new (PRE_LIFT, LIFT: abort first, REOBSERVE)
-    LOOK_AGAIN = 3  # LIFT only: abort, set down, go out of view and enter REOBSERVE
+    REGRASP = 2  # at s_new (PRE_LIFT; LIFT or HOLD: abort first; REOBSERVE)
+    LOOK_AGAIN = 3  # LIFT or HOLD: abort, set down, go out of view and enter REOBSERVE
     PROPOSE = 4  # REOBSERVE only: re-grasp at the proposer's grasp for the cloud seen now
 
 
@@ -273,6 +273,7 @@ class GraspSequencer(LeafSystem):
         memory: _Memory = copy.deepcopy(self._memory(context))
         desired = HandState.from_vector(context.get_discrete_state(self._desired_index).get_value())
         mode = memory.status.mode
+        abort = self._abort_requested(context) if mode in (Mode.LIFT, Mode.HOLD) else None
 
         if mode == Mode.IDLE:
             start = HandState.from_vector(self._measured.Eval(context))
@@ -285,9 +286,9 @@ class GraspSequencer(LeafSystem):
                 self._start_queue(memory, t, start, self._grasp_segments(memory.planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
-        elif mode in (Mode.LIFT, Mode.HOLD) and self._abort_requested(context) == Decision.REGRASP:
+        elif abort == Decision.REGRASP:
             self._regrasp(context, memory, t, desired, lowered_from=self._prelift_pose(memory, desired))
-        elif mode in (Mode.LIFT, Mode.HOLD) and self._abort_requested(context) == Decision.LOOK_AGAIN:
+        elif abort == Decision.LOOK_AGAIN:
             self._look_again(memory, t, desired, lowered_from=self._prelift_pose(memory, desired))
         elif memory.segment is not None:
             seg = memory.segment
