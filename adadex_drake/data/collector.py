@@ -72,6 +72,9 @@ class CollectConfig:
     learned_map_grasp: MapGraspConfig = field(default_factory=MapGraspConfig)
     max_penetration: float = 0.005  # m, synthesized candidates deeper in the object are not run
     max_contact_distance: float = 0.012  # m, mean pad-to-surface distance of the chosen pads
+    # Stop an attempt as soon as its lift can no longer succeed (`data.lift_foresight`: the hand clear above
+    # an object that cannot rise on its own); the label is the full run's, the attempt ~1 s shorter.
+    stop_decided_failures: bool = True
     perturbation: PerturbationConfig = field(default_factory=PerturbationConfig)
     synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)
     sequencer: SequencerConfig = field(default_factory=collection_sequencer)
@@ -173,7 +176,7 @@ def run_shard(task: ShardTask) -> ShardSummary:
     scenario.sequencer = cfg.sequencer
     scenario = scenario.for_trial(task.object_spec or task.object_name, task.shard_seed, scale=task.object_scale)
     rng = np.random.default_rng(task.shard_seed)
-    executor = AttemptExecutor(scenario)
+    executor = AttemptExecutor(scenario, stop_decided_failures=cfg.stop_decided_failures)
     obs = executor.observe(rng)
     if task.object_split:
         split, category = task.object_split, task.object_category

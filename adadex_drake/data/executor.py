@@ -11,7 +11,10 @@ An attempt (`run`):
      episode's business, not the data's), then runs approach -> close -> settle -> pre-lift -> lift -> hold,
   3. snapshots touch, hand state and hand cloud at the pre-lift moment (a simulator monitor, so the
      snapshot is the exact step the sequencer enters PRE_LIFT), and
-  4. labels y with the shared success criterion of `adadex_drake.eval.success`.
+  4. labels y with the shared success criterion of `adadex_drake.eval.success`; with
+     `stop_decided_failures` (the default) an attempt whose lift can no longer succeed stops there
+     (`data.lift_foresight`: the hand clear above an object that cannot rise on its own), labelled
+     "not lifted" as the full run would be, its rise and sim_time those of the moment it stopped.
 
 Frames: W world; C the *object-centric frame* of the records: origin at the centroid of the object cloud
 as perceived at rest, axes parallel to W (z up). C is what a real robot can compute from its camera cloud,
@@ -27,6 +30,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from adadex_drake.config.scenario import Scenario
+from adadex_drake.data.lift_foresight import LiftForesight
 from adadex_drake.diagrams.station import MakeGraspStation
 from adadex_drake.eval.episode import PARK_POSITION_W
 from adadex_drake.eval.success import SuccessCriteria, lift_failure_reason, object_lost_reason, pose_change
@@ -97,10 +101,15 @@ def pose_vector(X: RigidTransform) -> np.ndarray:
 class AttemptExecutor:
     """Runs grasp attempts on one object. Build once per worker and object; call `observe`, then `run`."""
 
-    def __init__(self, scenario: Scenario, criteria: SuccessCriteria | None = None, max_sim_time: float = 10.0):
+    #: How often (s, simulated) the lift's outcome is foreseen during the lift and the hold.
+    FORESIGHT_PERIOD = 0.02
+
+    def __init__(self, scenario: Scenario, criteria: SuccessCriteria | None = None, max_sim_time: float = 10.0,
+                 stop_decided_failures: bool = True):
         self.scenario = scenario
         self.criteria = criteria or SuccessCriteria()
         self.max_sim_time = max_sim_time
+        self.stop_decided_failures = stop_decided_failures
         builder = DiagramBuilder()
         self.station = builder.AddNamedSystem("station", MakeGraspStation(scenario))
         self.sequencer = builder.AddNamedSystem(
@@ -115,6 +124,9 @@ class AttemptExecutor:
         self.context = self.simulator.get_mutable_context()
         self._rest_context = None
         self._observation: Observation | None = None
+        self._foresight = LiftForesight(
+            self.station.hand, self.station.object_body, self.station.object_model.mesh.convex_hull.vertices,
+            self.criteria.min_rise_fraction * scenario.sequencer.lift_height)
 
     # ---- contexts -----------------------------------------------------------------------------------
     @property
@@ -182,10 +194,17 @@ class AttemptExecutor:
         snap: dict = {}
 
         table = self.scenario.table
+        rest_z = float(obs.X_WO.translation()[2])
+        lifting = (Mode.LIFT, Mode.HOLD)
+        snap["next_foresight"] = 0.0
+
+        # Called after every 5 ms step: the contexts and the object's body are looked up once per run.
+        plant_context = self.plant_context
+        body = self.station.object_body
 
         def monitor(root_context):
-            off = object_lost_reason(self.station.object_pose(self.station_context).translation(),
-                                     self.station.object_velocity(self.station_context), table.size, table.top_z,
+            off = object_lost_reason(body.EvalPoseInWorld(plant_context).translation(),
+                                     body.EvalSpatialVelocityInWorld(plant_context), table.size, table.top_z,
                                      root_context.get_time())
             if off:  # through the table, off it or ejected: stop before the body's state drifts to NaN
                 snap["off_table"] = off
@@ -197,6 +216,13 @@ class AttemptExecutor:
                 snap["hold"] = self._X_PO()
             if mode in (Mode.DONE, Mode.FAILED):
                 return EventStatus.ReachedTermination(None, "attempt finished")
+            t = root_context.get_time()
+            if self.stop_decided_failures and mode in lifting and t >= snap["next_foresight"]:
+                snap["next_foresight"] = t + self.FORESIGHT_PERIOD
+                why = self._foresight.failed(plant_context, rest_z)
+                if why:
+                    snap["decided"] = f"decided at {t:.2f} s: {why}"
+                    return EventStatus.ReachedTermination(None, "the lift cannot succeed")
             return EventStatus.Succeeded()
 
         self.simulator.set_monitor(monitor)
@@ -231,6 +257,9 @@ class AttemptExecutor:
             slip, slip_angle = pose_change(snap["hold"], self._X_PO())
         if "off_table" in snap:
             reason, outcome = snap["off_table"], OUTCOME_CODES["not_lifted"]
+        elif "decided" in snap:
+            reason = lift_failure_reason(rise, self.scenario.sequencer.lift_height, slip, slip_angle, self.criteria)
+            reason, outcome = f"{reason} ({snap['decided']})", OUTCOME_CODES["not_lifted"]
         elif status.mode == Mode.DONE:
             reason = lift_failure_reason(rise, self.scenario.sequencer.lift_height, slip, slip_angle, self.criteria)
             outcome = OUTCOME_CODES["success"] if not reason else (

@@ -56,10 +56,11 @@ EJECTED_SPIN = 200.0  # rad/s
 def ejected_reason(V_WO, t: float) -> str:
     """"" while the object's spatial velocity V_WO (world; rad/s and m/s) is physical, else the failure
     reason: the object was ejected (a contact blow-up), so the run stops before its state turns to NaN."""
-    w = float(np.linalg.norm(V_WO.rotational()))
-    v = float(np.linalg.norm(V_WO.translational()))
-    if v <= EJECTED_SPEED and w <= EJECTED_SPIN:
+    w, v = V_WO.rotational(), V_WO.translational()
+    w2, v2 = float(w.dot(w)), float(v.dot(v))  # squared: checked after every step of an attempt
+    if v2 <= EJECTED_SPEED**2 and w2 <= EJECTED_SPIN**2:  # False for NaN too
         return ""
+    w, v = np.sqrt(w2), np.sqrt(v2)
     return (f"object ejected at {t:.2f} s ({v:.1f} m/s, {w:.0f} rad/s: the contact solution blew up; "
             f"limits {EJECTED_SPEED:g} m/s, {EJECTED_SPIN:g} rad/s)")
 

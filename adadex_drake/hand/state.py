@@ -8,6 +8,7 @@ p + Δp, exp(Δω) · q, clamp(j + Δj): quaternions are never added component-w
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,17 +80,26 @@ class HandState:
     def __post_init__(self):
         # Copies, then read-only: a HandState never changes, so the systems' abstract states that hold one
         # (Drake clones them with copy.deepcopy at every unrestricted update) can share it (`__deepcopy__`).
+        # Built at every control period: the checks below are scalar (one sum finds any NaN or inf).
         p = np.array(self.p, dtype=float).reshape(-1)
-        q = np.asarray(self.q, dtype=float).reshape(-1)
+        q = np.array(self.q, dtype=float).reshape(-1)
         j = np.array(self.j, dtype=float).reshape(-1)
         if p.shape != (3,) or q.shape != (4,) or j.shape != (NUM_JOINTS,):
             raise ValueError(f"HandState needs p (3), q (4), j ({NUM_JOINTS}); got {p.shape}, {q.shape}, {j.shape}")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.all(np.isfinite(j))):
+        squared_norm = float(q.dot(q))
+        if not math.isfinite(float(p.sum()) + squared_norm + float(j.sum())):
             raise ValueError("HandState has non-finite entries")
-        q = quat_normalize(q)
-        for name, value in (("p", p), ("q", q), ("j", j)):
-            value.setflags(write=False)
-            object.__setattr__(self, name, value)
+        if squared_norm < 1e-18:
+            raise ValueError(f"quaternion {q} has no direction (norm {math.sqrt(squared_norm)})")
+        q /= math.sqrt(squared_norm)  # as quat_normalize: the same rounding as np.linalg.norm
+        if q[0] < 0:
+            q = -q
+        p.flags.writeable = False
+        q.flags.writeable = False
+        j.flags.writeable = False
+        object.__setattr__(self, "p", p)
+        object.__setattr__(self, "q", q)
+        object.__setattr__(self, "j", j)
 
     def __copy__(self) -> "HandState":
         return self
