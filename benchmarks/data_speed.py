@@ -9,8 +9,9 @@
    about 49 grasps/s on an RTX 3090.)
 2. Execution: one full collection shard (the default CollectConfig: 25 attempts incl. synthesis,
    station build and camera render) per object and contact model, in a fresh single-threaded process;
-   prints attempts per core-hour (everything a shard does, divided by its wall time), the attempts'
-   own mean wall time and simulated time. With `--full-attempts` each shard runs a second time with
+   prints attempts per core-hour (everything a shard does, divided by its wall time), the same per hour
+   of the process's CPU time (robust to a shared or throttled machine, whose wall time stretches), the
+   attempts' own mean wall time and simulated time. With `--full-attempts` each shard runs a second time with
    `CollectConfig.stop_decided_failures` off (every attempt simulated to the end of its hold), and the
    row says whether both runs gave the same labels.
 Run it on otherwise idle cores: the figures are per core.
@@ -35,10 +36,13 @@ d = tempfile.mkdtemp()
 store = AttemptStore(d + "/b.zarr", create=True)
 cfg = CollectConfig(); cfg.stop_decided_failures = stop
 task = plan_tasks(str(store.path), [obj], 25, seed, s, cfg, provenance(seed))[0]
-t = time.perf_counter(); summary = run_shard(task); wall = time.perf_counter() - t
+t, c = time.perf_counter(), time.process_time()
+summary = run_shard(task)
+wall, cpu = time.perf_counter() - t, time.process_time() - c
 rows, _ = store.read_all(fields=["wall_time", "success", "outcome", "sim_time"])
 print(json.dumps(dict(attempts=summary.attempts, successes=summary.successes, unreachable=summary.unreachable,
-                      wall=wall, attempt_wall=float(rows["wall_time"].mean()), sim=float(rows["sim_time"].mean()),
+                      wall=wall, cpu=cpu, attempt_wall=float(rows["wall_time"].mean()),
+                      sim=float(rows["sim_time"].mean()),
                       labels=[int(o) for o in rows["outcome"]])))
 """
 
@@ -81,7 +85,7 @@ def main():
     synthesis_figures(objects, args.num, args.seed)
     print("\nexecution (one 25-attempt shard per row, 1 thread, fresh process)")
     print(f"{'object':<12}{'contact':<14}{'run':<10}{'attempts':>9}{'success':>9}{'s/attempt':>10}"
-          f"{'sim s':>7}{'attempts/core-h':>16}  labels")
+          f"{'sim s':>7}{'attempts/core-h':>16}{'per CPU-h':>10}  labels")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     modes = [("stopped", "1"), ("full", "0")] if args.full_attempts else [("stopped", "1")]
     for contact in args.contacts.split(","):
@@ -99,7 +103,7 @@ def main():
                 same = "" if len(labels) < 2 else ("same" if labels["full"] == labels["stopped"] else "DIFFER")
                 share = r["successes"] / max(r["attempts"], 1)
                 print(f"{obj:<12}{contact:<14}{mode:<10}{r['attempts']:>9}{share:>9.0%}{r['attempt_wall']:>10.2f}"
-                      f"{r['sim']:>7.2f}{rate:>16.0f}  {same}")
+                      f"{r['sim']:>7.2f}{rate:>16.0f}{r['attempts'] / r['cpu'] * 3600:>10.0f}  {same}")
 
 
 if __name__ == "__main__":
