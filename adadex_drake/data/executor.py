@@ -196,16 +196,16 @@ class AttemptExecutor:
         table = self.scenario.table
         rest_z = float(obs.X_WO.translation()[2])
         lifting = (Mode.LIFT, Mode.HOLD)
-        snap["next_foresight"] = 0.0
+        next_foresight = [0.0]  # simulated time of the next foresight check (s)
 
         # Called after every 5 ms step: the contexts and the object's body are looked up once per run.
         plant_context = self.plant_context
         body = self.station.object_body
 
         def monitor(root_context):
+            t = root_context.get_time()
             off = object_lost_reason(body.EvalPoseInWorld(plant_context).translation(),
-                                     body.EvalSpatialVelocityInWorld(plant_context), table.size, table.top_z,
-                                     root_context.get_time())
+                                     body.EvalSpatialVelocityInWorld(plant_context), table.size, table.top_z, t)
             if off:  # through the table, off it or ejected: stop before the body's state drifts to NaN
                 snap["off_table"] = off
                 return EventStatus.ReachedTermination(None, "object left the table")
@@ -216,9 +216,8 @@ class AttemptExecutor:
                 snap["hold"] = self._X_PO()
             if mode in (Mode.DONE, Mode.FAILED):
                 return EventStatus.ReachedTermination(None, "attempt finished")
-            t = root_context.get_time()
-            if self.stop_decided_failures and mode in lifting and t >= snap["next_foresight"]:
-                snap["next_foresight"] = t + self.FORESIGHT_PERIOD
+            if self.stop_decided_failures and mode in lifting and t >= next_foresight[0]:
+                next_foresight[0] = t + self.FORESIGHT_PERIOD
                 why = self._foresight.failed(plant_context, rest_z)
                 if why:
                     snap["decided"] = f"decided at {t:.2f} s: {why}"
@@ -257,11 +256,11 @@ class AttemptExecutor:
             slip, slip_angle = pose_change(snap["hold"], self._X_PO())
         if "off_table" in snap:
             reason, outcome = snap["off_table"], OUTCOME_CODES["not_lifted"]
-        elif "decided" in snap:
+        elif "decided" in snap or status.mode == Mode.DONE:
+            # A decided failure is judged by the same criterion at the moment it stopped ("not lifted").
             reason = lift_failure_reason(rise, self.scenario.sequencer.lift_height, slip, slip_angle, self.criteria)
-            reason, outcome = f"{reason} ({snap['decided']})", OUTCOME_CODES["not_lifted"]
-        elif status.mode == Mode.DONE:
-            reason = lift_failure_reason(rise, self.scenario.sequencer.lift_height, slip, slip_angle, self.criteria)
+            if "decided" in snap:
+                reason = f"{reason} ({snap['decided']})"
             outcome = OUTCOME_CODES["success"] if not reason else (
                 OUTCOME_CODES["not_lifted"] if reason.startswith("object not lifted") else OUTCOME_CODES["slipped"])
         elif status.mode == Mode.FAILED:

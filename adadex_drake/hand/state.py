@@ -24,8 +24,8 @@ CORRECTION_DIM = 3 + 3 + NUM_JOINTS  # 28
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion (w x y z) with w >= 0 (one representative of the double cover)."""
     q = np.asarray(q, dtype=float)
-    n = np.linalg.norm(q)
-    if not np.isfinite(n) or n < 1e-9:
+    n = math.sqrt(float(q.dot(q)))  # np.linalg.norm's rounding, without its overhead (called every period)
+    if not math.isfinite(n) or n < 1e-9:
         raise ValueError(f"quaternion {q} has no direction (norm {n})")
     q = q / n
     return -q if q[0] < 0 else q
@@ -86,14 +86,9 @@ class HandState:
         j = np.array(self.j, dtype=float).reshape(-1)
         if p.shape != (3,) or q.shape != (4,) or j.shape != (NUM_JOINTS,):
             raise ValueError(f"HandState needs p (3), q (4), j ({NUM_JOINTS}); got {p.shape}, {q.shape}, {j.shape}")
-        squared_norm = float(q.dot(q))
-        if not math.isfinite(float(p.sum()) + squared_norm + float(j.sum())):
+        if not math.isfinite(float(p.sum()) + float(q.dot(q)) + float(j.sum())):
             raise ValueError("HandState has non-finite entries")
-        if squared_norm < 1e-18:
-            raise ValueError(f"quaternion {q} has no direction (norm {math.sqrt(squared_norm)})")
-        q /= math.sqrt(squared_norm)  # as quat_normalize: the same rounding as np.linalg.norm
-        if q[0] < 0:
-            q = -q
+        q = quat_normalize(q)
         p.flags.writeable = False
         q.flags.writeable = False
         j.flags.writeable = False
