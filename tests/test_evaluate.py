@@ -7,6 +7,7 @@ and needs no simulation.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -220,7 +221,8 @@ def test_every_method_is_registered_with_its_name():
              "ablation-regressed-pose", "adadexgrasp-regressed-pose", "adadexgrasp-keep-best",
              "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
              "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check",
-             "adadexgrasp-look-again", "adadexgrasp-look-again-correct", "adadexgrasp-carry-check"}
+             "adadexgrasp-look-again", "adadexgrasp-look-again-correct", "adadexgrasp-carry-check",
+             "adadexgrasp-topple-check"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -287,6 +289,12 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
         assert config.lift_check and config.lift_check_regrasp == regrasp and not config.lift_check_hold, name
     config = build_method("adadexgrasp-carry-check", ctx, scenario).refinement.config
     assert config.lift_check and config.lift_check_regrasp == "look_correct" and config.lift_check_hold
+    assert not config.propose_when_turned_over and not scenario.sequencer.regain_rest_height
+    # The topple check sets its sequencer option on the scenario it is built for, and only there.
+    own = copy.deepcopy(scenario)
+    config = build_method("adadexgrasp-topple-check", ctx, own).refinement.config
+    assert config.lift_check_hold and config.lift_check_regrasp == "look_correct" and config.propose_when_turned_over
+    assert own.sequencer.regain_rest_height and not scenario.sequencer.regain_rest_height
 
 
 # ---- baselines ----------------------------------------------------------------------------------------

@@ -657,17 +657,17 @@ FAST_SEQUENCER = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_ti
 
 
 def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, moved: tuple | None = None,
-                  pads_lost: tuple | None = None):
+                  pads_lost: tuple | None = None, sequencer: SequencerConfig = FAST_SEQUENCER):
     """GraspRefinement <-> GraspSequencer (IK planning against a box cloud), without physics: the measured
     state is held at the start pose (the sequencer reads it only to start) and the touch is `touch`'s (two
     pads pressing); the heuristic proposer's grasp on the cloud is the target. `moved` (t, f): from time t
     the object's cloud is f(xyz, rgb) -> (xyz, rgb), as after a drop. `pads_lost` (t0, t1): no pad presses
-    from t0 to t1. Returns (sequencer status, refinement
+    from t0 to t1. `sequencer`: the sequencer's settings. Returns (sequencer status, refinement
     log, commanded hand state at t_end, first target)."""
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
     builder = DiagramBuilder()
-    seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=FAST_SEQUENCER))
+    seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=sequencer))
     ref = builder.AddSystem(GraspRefinement(judge, corrector, config, mapping_radius=RADIUS))
     proposer = builder.AddSystem(HeuristicGraspProposerSystem(table_top_z=0.0))
     builder.Connect(proposer.get_target_output_port(), seq.get_target_input_port())
@@ -751,10 +751,12 @@ def test_lift_check_aborts_a_lift_the_pads_lose_and_counts_the_corrections():
 MOVED_AT = 1.2  # s
 
 
-@pytest.mark.parametrize("regrasp", ["look_propose", "look_correct"])
-def test_lift_check_looks_again_after_a_drop_and_regrasps_where_the_object_is_now(regrasp):
+@pytest.mark.parametrize("regrasp,turned_over_check", [("look_propose", False), ("look_correct", False),
+                                                        ("look_correct", True)])
+def test_lift_check_looks_again_after_a_drop_and_regrasps_where_the_object_is_now(regrasp, turned_over_check):
     judge, corrector = RecordingJudge(0.9), ShiftCorrector(step=(0.0, 0.0, 0.004))
-    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1, lift_check_regrasp=regrasp)
+    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1, lift_check_regrasp=regrasp,
+                              propose_when_turned_over=turned_over_check)  # a slide: the check lets it correct
     offset = np.array([0.03, -0.02, 0.0])  # where the "drop" left the object
     status, log, desired, target = run_real_loop(judge, corrector, config, 5.0,
                                                  moved=(MOVED_AT, lambda xyz, rgb: (xyz + offset, rgb)))
@@ -778,6 +780,58 @@ def test_lift_check_looks_again_after_a_drop_and_regrasps_where_the_object_is_no
     np.testing.assert_allclose(judge.calls[0][2].p, start_p - xyz.mean(axis=0), atol=1e-9)
     np.testing.assert_allclose(judge.calls[1][2].p, start_p - xyz.mean(axis=0) - offset, atol=1e-9)
     assert len(judge.calls) == 2
+
+
+def _fallen_over(xyz, rgb):
+    """The test box (6 x 6 x 10 cm, standing on the table) fallen on its side: its long axis along -y, resting
+    on the table 2 cm further along +x."""
+    rel = np.asarray(xyz, dtype=float) - [0.0, 0.0, 0.05]
+    return np.column_stack([rel[:, 0] + 0.02, -rel[:, 2], rel[:, 1] + 0.03]), rgb
+
+
+@pytest.mark.parametrize("turned_over_check", [False, True])
+def test_a_drop_that_turns_the_object_over_is_regrasped_by_the_proposer_and_lifted_back_up(turned_over_check):
+    judge, corrector = RecordingJudge(0.9), ShiftCorrector(step=(0.0, 0.0, 0.004))
+    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1,
+                              lift_check_regrasp="look_correct", propose_when_turned_over=turned_over_check)
+    sequencer = dataclasses.replace(FAST_SEQUENCER, regain_rest_height=True)
+    status, log, desired, _ = run_real_loop(judge, corrector, config, 5.0, moved=(MOVED_AT, _fallen_over),
+                                            sequencer=sequencer)
+    look = [e for e in log if e.get("check") == "look"]
+    assert len(look) == 1
+    if not turned_over_check:  # the correction from the touch of the standing box, whatever the new cloud shows
+        assert look[0]["action"] == "regrasp" and "height_change" not in look[0]
+        return
+    xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
+    assert look[0]["action"] == "propose" and "turned over" in look[0]["reason"], look[0]
+    assert look[0]["height_change"] == pytest.approx(0.6 / 1.0 - 1.0, abs=0.02)  # 10 cm tall -> 6 cm
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    # The proposer's grasp on the fallen box, lifted farther by how much lower the box's cloud now rests.
+    fallen = point_cloud_to_numpy(numpy_to_point_cloud(*_fallen_over(xyz, rgb)))[0]  # as the ports carry it
+    np.testing.assert_allclose(status.target.p, HeuristicGraspProposer(table_top_z=0.0).propose(fallen).p, atol=1e-6)
+    sunk = float(xyz[:, 2].mean() - fallen[:, 2].mean())
+    assert 0.01 < sunk < sequencer.max_lift_extension
+    assert status.lift_extension == pytest.approx(sunk, abs=1e-6)
+    np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, sequencer.lift_height + sunk], atol=1e-6)
+
+
+def test_the_lift_extension_is_capped_and_off_by_default():
+    judge = RecordingJudge(0.9)
+    config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1,
+                              lift_check_regrasp="look_propose")
+    capped = dataclasses.replace(FAST_SEQUENCER, regain_rest_height=True, max_lift_extension=0.005)
+    status, _, desired, _ = run_real_loop(judge, ShiftCorrector(), config, 5.0, moved=(MOVED_AT, _fallen_over),
+                                          sequencer=capped)
+    assert status.mode == Mode.DONE and status.lift_extension == pytest.approx(0.005)
+    np.testing.assert_allclose(desired.p - status.closed.p, [0.0, 0.0, capped.lift_height + 0.005], atol=1e-9)
+    plain, _, desired, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), config, 5.0,
+                                         moved=(MOVED_AT, _fallen_over))
+    assert plain.mode == Mode.DONE and plain.lift_extension == 0.0
+    np.testing.assert_allclose(desired.p - plain.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
+    with pytest.raises(ValueError, match="max_lift_extension"):
+        SequencerConfig(max_lift_extension=-0.01)
+    with pytest.raises(ValueError, match="turned_over_height_change"):
+        RefinementConfig(turned_over_height_change=1.5)
 
 
 def test_lift_check_hold_watches_the_hold_too():

@@ -54,6 +54,12 @@ class SequencerConfig:
     # from which the cameras see the object unoccluded) and waits `look_time` for the object to come to rest.
     look_position: list[float] = field(default_factory=lambda: [0.0, 0.45, 0.45])
     look_time: float = 0.5
+    # After a look (REOBSERVE), lift farther by as much as the object's cloud now rests lower than the cloud
+    # at the start (its centroid's height, at most `max_lift_extension` m): the lift's goal is the object
+    # `lift_height` above where it stood, and a drop that turned a bottle over left it lower. Off: every
+    # lift is `lift_height`. (A method sets it; the success criterion is unchanged: `eval.success`.)
+    regain_rest_height: bool = False
+    max_lift_extension: float = 0.1
     reach: ReachConfig = field(default_factory=ReachConfig)
 
     def __post_init__(self):
@@ -69,5 +75,7 @@ class SequencerConfig:
             raise ValueError("SequencerConfig.look_time must be > 0")
         if self.lift_height < 0:
             raise ValueError("SequencerConfig.lift_height must be >= 0")
+        if not self.max_lift_extension >= 0:
+            raise ValueError(f"SequencerConfig.max_lift_extension must be >= 0, got {self.max_lift_extension}")
         self.reach.validate()
         return self

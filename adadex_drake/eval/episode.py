@@ -175,6 +175,7 @@ def run_episode(scenario: Scenario, *, meshcat: Meshcat | None = None, record: s
                                                 "rise_last_lift": (None if lift_start_z is None else
                                                                    float(X_WO.translation()[2] - lift_start_z)),
                                                 "proposer_error": proposer_error,
+                                                "lift_extension": float(status.lift_extension),
                                                 **first_grasp,
                                                 **refinement_extras(pipeline, ctx)})
 

@@ -252,8 +252,14 @@ def _refinement(scenario, ctx, judge, corrector, **loop):
                            mapping_radius=scenario.tactile.mapping_radius)
 
 
-def _build_adadexgrasp(ctx, scenario, name, ablation=None, decoded=True, switch=False, **loop):
-    """The learned proposer and the classifier + adapter loop; `loop`: `RefinementConfig` fields."""
+def _build_adadexgrasp(ctx, scenario, name, ablation=None, decoded=True, switch=False, sequencer=None, **loop):
+    """The learned proposer and the classifier + adapter loop; `loop`: `RefinementConfig` fields; `sequencer`:
+    `SequencerConfig` fields set on `scenario.sequencer` (in place: the pipeline is built from it afterwards)."""
+    for field_name, value in (sequencer or {}).items():
+        if not hasattr(scenario.sequencer, field_name):
+            raise ValueError(f"method {name}: SequencerConfig has no field {field_name!r}")
+        setattr(scenario.sequencer, field_name, value)
+    scenario.sequencer.validate()
     load = (lambda m: _ablation_model(ctx, m, ablation, name)) if ablation else (lambda m: _base_model(ctx, m, name))
     cmap, pose, classifier, adapter = (load(m) for m in ("cmap", "pose", "classifier", "adapter"))
     judge, corrector = classifier, adapter
@@ -412,6 +418,15 @@ def _registry() -> dict[str, MethodSpec]:
                    _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
                               lift_check_hold=True),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-topple-check", "as adadexgrasp-carry-check; when the drop turned the object over "
+                   "(the cloud seen again is more than 25% taller or shorter) the re-grasp is the proposer's grasp "
+                   "on the new cloud instead of the correction from the touch of the object as it stood "
+                   "(RefinementConfig.propose_when_turned_over), and after a look the lift goes farther by as "
+                   "much as the object now rests lower (SequencerConfig.regain_rest_height)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
+                              lift_check_hold=True, propose_when_turned_over=True,
+                              sequencer={"regain_rest_height": True}),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "
                    "the cameras' view, the object is seen again where the drop left it, and the re-grasp is "
                    "the proposer's grasp on that cloud (RefinementConfig.lift_check_regrasp look_propose)",
@@ -488,6 +503,7 @@ def check_method(name: str, ctx: MethodContext) -> None:
 
 
 def build_method(name: str, ctx: MethodContext, scenario) -> MethodParts:
-    """The proposer and refinement of method `name` for `scenario` (a validated Scenario)."""
+    """The proposer and refinement of method `name` for `scenario` (a validated Scenario). A method may set
+    sequencer options on `scenario` (`SequencerConfig`, in place): build the pipeline from it after this call."""
     spec = get_method(name)
     return spec.build(ctx, scenario, name)

@@ -20,7 +20,9 @@ at rest no longer shows it. With ``lift_check_regrasp`` "look_propose" or "look_
 LOOK_AGAIN instead: the sequencer sets the object down, takes the hand out of the cameras' view and waits
 in REOBSERVE; there the refinement latches the cloud it sees now (the frame C of every later judgement)
 and decides PROPOSE (the proposer's first grasp on that cloud) or REGRASP at the corrector's proposal from
-the pre-lift touch, placed in the new cloud's frame C. Either counts in k.
+the pre-lift touch, placed in the new cloud's frame C. Either counts in k. With ``propose_when_turned_over``
+"look_correct" proposes instead when the new cloud's height differs from the old one's by more than
+``turned_over_height_change`` (the drop turned the object over: a bottle lying on its side).
 
 With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
@@ -124,6 +126,12 @@ class RefinementConfig:
     # Watch the hold too (the object carried at the top for SequencerConfig.hold_time): objects that slide
     # out after the lift has stopped. Off: the lift only.
     lift_check_hold: bool = False
+    # With "look_correct": when the cloud seen after the drop is taller or shorter than the cloud the touch was
+    # judged on by more than `turned_over_height_change` (a fraction of that height), the drop turned the object
+    # over, and a correction from the touch of the object as it stood means nothing: the re-grasp is the
+    # proposer's grasp on the new cloud (PROPOSE). Off: the correction whatever the new cloud looks like.
+    propose_when_turned_over: bool = False
+    turned_over_height_change: float = 0.25
 
     def __post_init__(self):
         self.validate()
@@ -146,6 +154,9 @@ class RefinementConfig:
         if self.lift_check_regrasp not in LIFT_CHECK_REGRASPS:
             raise ValueError(f"RefinementConfig.lift_check_regrasp must be one of {LIFT_CHECK_REGRASPS}, got "
                              f"{self.lift_check_regrasp!r}")
+        if not 0.0 < self.turned_over_height_change < 1.0:
+            raise ValueError(f"RefinementConfig.turned_over_height_change must lie in (0, 1), got "
+                             f"{self.turned_over_height_change}")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -173,6 +184,14 @@ class RefinementMemory:
         # (each update appends new ones to its own copy), so new lists that share the entries are a deep copy.
         return dataclasses.replace(self, probabilities=list(self.probabilities), corrections=list(self.corrections),
                                    log=list(self.log), grasps_W=list(self.grasps_W), errors=list(self.errors))
+
+
+def height_change(xyz_before: np.ndarray, xyz_after: np.ndarray) -> float:
+    """The relative change of a cloud's vertical extent (max z - min z, W): after / before - 1. A bottle that
+    fell on its side: about -0.6; an object that slid or turned about the vertical: about 0."""
+    h0 = float(np.ptp(np.asarray(xyz_before)[:, 2]))
+    h1 = float(np.ptp(np.asarray(xyz_after)[:, 2]))
+    return h1 / max(h0, 1e-6) - 1.0
 
 
 class _SharedCloud(tuple):
@@ -478,6 +497,7 @@ class GraspRefinement(VisuoTactileInputs):
         k = memory.iteration
         entry = {"time": float(context.get_time()), "iteration": k, "y": float("nan"), "check": "look"}
         memory.log.append(entry)
+        before = memory.cloud
         try:
             memory.cloud = _SharedCloud(self.read_object_cloud(context))
         except ValueError as e:  # the sequencer's planning on that cloud fails too, and records why
@@ -489,6 +509,13 @@ class GraspRefinement(VisuoTactileInputs):
         if self.config.lift_check_regrasp == "look_propose":
             memory.iteration = k + 1
             return fallback("looked again after the drop: the proposer's grasp on the new cloud")
+        if self.config.propose_when_turned_over and before is not None:
+            change = height_change(before[0], memory.cloud[0])
+            entry["height_change"] = change
+            if abs(change) > self.config.turned_over_height_change:
+                memory.iteration = k + 1
+                return fallback(f"looked again after the drop: the cloud's height changed by {change:+.0%}, the "
+                                "object turned over: the proposer's grasp on the new cloud")
         # status.target is still the grasp whose lift was dropped: the look's queue plans no new grasp.
         decision = self._correct(memory, entry, memory.prelift.value, status.target,
                                  "looked again after the drop: the correction in the new cloud's frame", fallback,

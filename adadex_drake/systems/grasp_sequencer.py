@@ -85,6 +85,8 @@ class SequencerStatus:
     pregrasp: HandState | None = None
     closed: HandState | None = None
     regrasps: int = 0
+    #: m: how much farther than `lift_height` the lifts go (`SequencerConfig.regain_rest_height`; 0 until a look)
+    lift_extension: float = 0.0
 
     def __deepcopy__(self, memo):
         # The timeline's entries are (str, float) tuples and the HandStates are immutable: a new list is
@@ -100,11 +102,12 @@ class _Memory:
     segment_start_time: float = 0.0
     segment_start_state: HandState | None = None
     planner: ReachPlanner | None = None  # the episode's planner, for re-grasps (shared by copies: a memo only)
+    rest_height: float | None = None  # m, W: the height of the centroid of the cloud the first grasp was planned on
 
     def __deepcopy__(self, memo):
         return _Memory(status=copy.deepcopy(self.status, memo), queue=list(self.queue), segment=self.segment,
                        segment_start_time=self.segment_start_time, segment_start_state=self.segment_start_state,
-                       planner=self.planner)
+                       planner=self.planner, rest_height=self.rest_height)
 
 
 @dataclass(frozen=True)
@@ -282,7 +285,9 @@ class GraspSequencer(LeafSystem):
                 if not np.all(np.isfinite(target_vector)):
                     raise ValueError("no grasp target (the proposer found none)")
                 target = HandState.from_vector(target_vector).clamped(self.spec)
-                memory.planner = self._planner_for(context, self._cloud.Eval(context).xyzs().T)
+                xyz_W = self._cloud.Eval(context).xyzs().T
+                memory.planner = self._planner_for(context, xyz_W)
+                memory.rest_height = float(np.mean(xyz_W[:, 2]))
                 self._start_queue(memory, t, start, self._grasp_segments(memory.planner, start, target, memory))
             except (PlanningError, ValueError) as e:
                 self._fail(memory, t, f"planning: {e}")
@@ -329,7 +334,8 @@ class GraspSequencer(LeafSystem):
         if code == Decision.WAIT:
             return
         if code == Decision.LIFT:
-            lifted = HandState(desired.p + np.array([0.0, 0.0, cfg.lift_height]), desired.q, desired.j)
+            lift = cfg.lift_height + memory.status.lift_extension
+            lifted = HandState(desired.p + np.array([0.0, 0.0, lift]), desired.q, desired.j)
             self._start_queue(memory, t, desired, [_Segment(Mode.LIFT, cfg.lift_time, lifted),
                                                    _Segment(Mode.HOLD, cfg.hold_time, None)])
             return
@@ -345,10 +351,11 @@ class GraspSequencer(LeafSystem):
 
     def _prelift_pose(self, memory: _Memory, desired: HandState) -> HandState:
         """The pre-lift pose of the lift or hold in progress: the LIFT segment's start, or the hold's pose
-        `lift_height` lower (the lift only raises the palm)."""
+        `lift_height` (+ the lift extension) lower (the lift only raises the palm)."""
         if memory.status.mode == Mode.LIFT:
             return memory.segment_start_state
-        return HandState(desired.p - np.array([0.0, 0.0, self.config.lift_height]), desired.q, desired.j)
+        lift = self.config.lift_height + memory.status.lift_extension
+        return HandState(desired.p - np.array([0.0, 0.0, lift]), desired.q, desired.j)
 
     def _release_segments(self, desired: HandState, lowered_from: HandState | None) -> tuple[list, HandState]:
         """Release and retreat from the commanded grasp `desired`: (segments, the retreated state). With
@@ -404,7 +411,11 @@ class GraspSequencer(LeafSystem):
             if not np.all(np.isfinite(vector)):
                 raise ValueError("no grasp target for the cloud seen after the drop")
             target = HandState.from_vector(vector).clamped(self.spec)
-            memory.planner = self._planner_for(context, self._cloud.Eval(context).xyzs().T)
+            xyz_W = self._cloud.Eval(context).xyzs().T
+            memory.planner = self._planner_for(context, xyz_W)
+            if self.config.regain_rest_height and memory.rest_height is not None and len(xyz_W):
+                sunk = memory.rest_height - float(np.mean(xyz_W[:, 2]))
+                memory.status.lift_extension = float(np.clip(sunk, 0.0, self.config.max_lift_extension))
             segments = self._grasp_segments(memory.planner, desired, target, memory)
             memory.status.regrasps += 1
             self._start_queue(memory, t, desired, segments)
