@@ -146,6 +146,7 @@ def _run(argv) -> int:
         EvalConfig,
         TrialLog,
         TrialTask,
+        build_object_models,
         check_resumable,
         error_text,
         has_error,
@@ -230,6 +231,12 @@ def _run(argv) -> int:
     print(f"{len(methods)} method(s) x {len(objects)} object(s) x {args.trials_per_object} trials = {len(trials)} "
           f"trials: {len(trials) - len(todo)} already done, {len(todo)} to run ({args.contact} contact, {where}, "
           f"seed {args.seed}) -> {out}")
+    if tasks and not args.ray:  # each object's model once, before the trials (Ray workers keep their own caches)
+        for built in tqdm(build_object_models(tasks, workers=args.workers), total=len({
+                (t.object_spec, t.scale) for t in todo}), unit="object", desc="object models", dynamic_ncols=True):
+            if built["error"]:
+                tqdm.write(f"object {built['object']}: its model could not be written ({built['error']}); its "
+                           "trials will record the error")
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), unit="trial", smoothing=0.1, dynamic_ncols=True)
 
     def postfix() -> str:

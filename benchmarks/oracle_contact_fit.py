@@ -11,7 +11,8 @@ good map into a grasp that lifts. For every scene (object, placement) of the cho
 4. for each such map the fitter, seeing only the cloud and the map, fits the hand and the best-energy
    grasp is executed, from the successful grasp perturbed by the data engine's perturbation noise
    ("perturbed") and, for the synthesized maps, from the heuristic grasp ("cold": it knows nothing of the
-   map's grasp).
+   map's grasp). With `--decoder ik --root-weights 0,W,...` each map is decoded with each pull of the palm
+   towards the start (`MapDecoderConfig.root_position_weight`), all from the same perturbed start.
 
 It prints the lift rate of each, on the scenes where a map exists, and writes the rows as JSON lines
 (resumable: finished scenes are skipped). Point contact, the collection stage timings.
@@ -32,7 +33,7 @@ from scene_runs import done_scenes, run_scenes, scene_rows
 
 
 def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int,
-              fit_config_yaml: str = "", decoder: str = "fit") -> dict:
+              fit_config_yaml: str = "", decoder: str = "fit", root_weights: tuple = (0.0,)) -> dict:
     import torch
 
     from adadex_drake.config.scenario import load_scenario
@@ -44,7 +45,7 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     from adadex_drake.planning.contact_fit import ContactMapFitter
     from adadex_drake.planning.contact_ik import ContactIKError
     from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
-    from adadex_drake.planning.map_decoder import ContactMapDecoder
+    from adadex_drake.planning.map_decoder import ContactMapDecoder, MapDecoderConfig
 
     torch.set_num_threads(1)
     s_seed = shard_seed(seed, object_name, placement)
@@ -86,7 +87,7 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             if rec is not None and rec.success:
                 successes.append(rec)
     fitter = ContactMapFitter(config=load_fit_config(fit_config_yaml)) if decoder == "fit" else None
-    ik_decoder = ContactMapDecoder() if decoder == "ik" else None
+    ik_decoders = {w: ContactMapDecoder(MapDecoderConfig(root_position_weight=w)) for w in root_weights}
     table_z_C = scenario.table.top_z - float(obs.p_WC[2])
     sources = [("synthesis", rec) for rec in successes[:maps]]
     if row["heuristic"]:  # the heuristic's own map: can the decoder give back a grasp that robust?
@@ -98,7 +99,9 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
         starts = {"perturbed": perturb(target_C, rng, PerturbationConfig())}
         if heuristic_W is not None and source == "synthesis":
             starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
-        for name, start_C in starts.items():
+        weights = (None,) if fitter is not None else root_weights  # the fit has no root pull
+        runs = [(name if not w else f"{name}_w{w:g}", start_C, w) for name, start_C in starts.items() for w in weights]
+        for name, start_C, weight in runs:
             t0 = time.perf_counter()
             fit = None
             try:
@@ -107,7 +110,7 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
                                      seed=int(rng.integers(2**31)))
                     best_C = HandState.from_vector(fit.states[0])
                 else:
-                    best_C = ik_decoder.decode(cloud_C, labels, start_C)
+                    best_C = ik_decoders[weight].decode(cloud_C, labels, start_C)
             except (ValueError, ContactIKError) as e:
                 entry[name] = None
                 row["errors"].append(f"fit {name}: {e}")
@@ -164,6 +167,10 @@ def main(argv=None) -> int:
     p.add_argument("--fit-config", default="", help="ContactFitConfig overrides as YAML, e.g. 'w_map: 100'")
     p.add_argument("--decoder", choices=("fit", "ik"), default="fit",
                    help="fit: ContactMapFitter (energy); ik: ContactMapDecoder (pads on the regions by IK)")
+    p.add_argument("--root-weights", default="0",
+                   help="ik decoder: comma-separated pulls of the palm position towards the start (per m^2, "
+                        "MapDecoderConfig.root_position_weight); each is decoded and executed (0: 'perturbed', "
+                        "others 'perturbed_wW')")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, required=True, help="JSON lines, one per scene (resumed)")
     args = p.parse_args(argv)
@@ -171,8 +178,11 @@ def main(argv=None) -> int:
     objects = args.objects.split(",") if args.objects else [e.name for e in list_objects(args.split)]
     done = done_scenes(args.out)
     load_fit_config(args.fit_config)  # a bad override fails here, not in every scene
-    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps, args.fit_config, args.decoder)
-             for k in range(args.placements) for o in objects if (o, k) not in done]
+    root_weights = tuple(float(w) for w in args.root_weights.split(","))
+    if any(not (np.isfinite(w) and w >= 0) for w in root_weights):
+        p.error(f"--root-weights must be finite and >= 0, got {args.root_weights}")
+    tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps, args.fit_config, args.decoder,
+              root_weights) for k in range(args.placements) for o in objects if (o, k) not in done]
     print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
     run_scenes(_task, tasks, args.out, workers=args.workers, describe=lambda row: (
         f"{row['object']} #{row['placement']}: heuristic {row['heuristic']}, "
@@ -191,8 +201,9 @@ def summarize(path: Path) -> None:
     h = np.mean([bool(r["heuristic"]) for r in with_map])
     print(f"heuristic on those scenes: {100 * h:.0f}% ({len(with_map)} scenes); on all: "
           f"{100 * np.mean([bool(r['heuristic']) for r in rows]):.0f}% ({len(rows)})")
+    starts = sorted({k[:-len("_fit_s")] for r in with_map for m in r["maps"] for k in m if k.endswith("_fit_s")})
     for source in ("synthesis", "heuristic"):
-        for start in ("perturbed", "cold"):
+        for start in starts:
             fits = [m[start] for r in with_map for m in r["maps"]
                     if m.get("source", "synthesis") == source and m.get(start) is not None]
             if not fits:

@@ -100,6 +100,33 @@ def test_resolve_objects_splits_names_and_bad_input(tmp_path):
     assert user[0].spec == str((tmp_path / "carton.obj").resolve())
 
 
+def test_each_objects_model_is_written_once_before_the_trials(tmp_path, monkeypatch):
+    """`build_object_models` writes one model per distinct object, however many trials and methods it has,
+    into the cache the stations read; a failure comes back with its reason instead of stopping the run."""
+    import trimesh
+    from pydrake.common.yaml import yaml_dump_typed
+
+    from adadex_drake.config.scenario import load_scenario
+    from adadex_drake.eval.protocol import build_object_models
+    monkeypatch.setenv("ADADEX_CACHE", str(tmp_path / "cache"))
+    for name in ("carton", "gone"):
+        trimesh.creation.box((0.05, 0.04, 0.08)).export(tmp_path / f"{name}.obj")
+    objs = resolve_objects("seen", f"{tmp_path / 'carton.obj'},{tmp_path / 'gone.obj'},box_00")
+    (tmp_path / "gone.obj").unlink()  # deleted after its selection: its model cannot be written
+    yaml = yaml_dump_typed(load_scenario(data="contact: point\n"))
+    tasks = [TrialTask(t, yaml, MethodContext()) for t in plan_trials(["heuristic", "adadexgrasp"], objs, 3, seed=0)]
+    assert len(tasks) == 18
+    built = {b["object"]: b for b in build_object_models(tasks, workers=1)}
+    assert len(built) == 3
+    assert built["box_00"]["error"] == "" and built[str((tmp_path / "carton.obj").resolve())]["error"] == ""
+    assert "gone.obj" in built[str((tmp_path / "gone.obj").resolve())]["error"]
+    folders = sorted(p.name for p in (tmp_path / "cache" / "objects").iterdir())
+    assert [f.split("-")[0] for f in folders] == ["box_00", "carton"], folders
+    sdfs = {p: p.stat().st_mtime_ns for p in (tmp_path / "cache" / "objects").glob("*/*.sdf")}
+    list(build_object_models(tasks, workers=1))  # found in the cache: nothing is written again
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "cache" / "objects").glob("*/*.sdf")} == sdfs
+
+
 def test_a_run_is_not_resumed_or_merged_on_a_changed_mesh_file(tmp_path):
     """Mesh files are recorded with the SHA-256 of their bytes: resuming into a folder, or merging folders,
     whose runs saw another file under the same path is refused, where it would mix two objects."""

@@ -12,7 +12,7 @@ from adadex_drake.hand.state import HandState
 from adadex_drake.objects import get_object
 from adadex_drake.planning.contact_ik import ContactIK, ContactIKError
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
-from adadex_drake.planning.map_decoder import ContactMapDecoder, map_around_grasp
+from adadex_drake.planning.map_decoder import ContactMapDecoder, MapDecoderConfig, map_around_grasp
 from adadex_drake.planning.map_grasp import MapGraspConfig, MapGraspProposer
 from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
 from adadex_drake.systems.point_cloud_utils import numpy_to_point_cloud, point_cloud_to_numpy
@@ -83,6 +83,28 @@ def test_the_decoder_brings_a_moved_grasp_back_onto_the_map_it_left(scene):
         decoder.decode(pts, np.zeros(len(pts), np.int64), start)
     with pytest.raises(ValueError, match="labels for"):
         decoder.targets(pts, labels[:10])
+
+
+def test_the_root_pull_keeps_the_palm_near_the_guess_with_the_pads_on_the_map(scene):
+    pts, grasp, pads = scene
+    labels = _one_hot_map(pts, pads)
+    start = _perturbed(grasp, [0.02, -0.015, 0.01], 0.15)
+    free = ContactMapDecoder()
+    pulled = ContactMapDecoder(MapDecoderConfig(root_position_weight=1000.0))
+    targets = free.targets(pts, labels)
+    offsets = {}
+    for name, decoder in (("free", free), ("pulled", pulled)):
+        s = decoder.decode(pts, labels, start)
+        decoder.ik.kin.set_state(s)
+        reached = decoder.ik.kin.pad_positions()
+        for k, p in targets.items():  # the pull never trades away the contacts (they are constraints)
+            assert np.abs(reached[k - 1] - p).max() <= decoder.config.ik.pad_tolerance + 1e-4, (name, k)
+        offsets[name] = float(np.linalg.norm(s.p - start.p))
+    assert offsets["pulled"] < offsets["free"] - 1e-3, offsets
+    with pytest.raises(ValueError, match="root_position_weight"):
+        MapDecoderConfig(root_position_weight=-1.0).validate()
+    with pytest.raises(ValueError, match="root_position_weight"):
+        free.ik.solve(targets, grasp.X_AP().rotation(), grasp, root_position_weight=float("nan"))
 
 
 def test_the_map_around_a_grasp_gives_each_pad_one_region_near_it(scene):

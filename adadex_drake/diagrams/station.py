@@ -21,6 +21,7 @@ Exported ports (the shared ones are the same in simulation and on hardware):
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import (
@@ -146,6 +147,26 @@ def _add_table(plant, table) -> None:
     plant.RegisterVisualGeometry(plant.world_body(), X_WT, shape, "table_visual", [0.76, 0.70, 0.60, 1.0])
 
 
+def write_object_model(scenario: Scenario) -> tuple[ObjectModel, Path]:
+    """The scenario's object and its Drake model file (.sdf), written under ``cache_dir() / "objects"`` or
+    reused from there: the collision geometry of `object_collision_mode` (a convex decomposition can take
+    minutes for a fine real mesh; `evaluate` writes each object's once before its trials)."""
+    model = resolve_object(scenario.object, scale=scenario.object_scale)
+    collision = object_collision_mode(scenario, model)
+    try:
+        sdf = model.write_drake_model(cache_dir() / "objects", collision=collision,
+                                      hydroelastic=object_hydroelastic_mode(collision))
+    except ConvexDecompositionError as err:
+        if scenario.object_collision != "auto":
+            raise
+        # A mesh CoACD cannot decompose still gets a body: its hull (its cavities and holes close).
+        warnings.warn(f"{model.name}: {err}; using its convex hull as collision geometry", RuntimeWarning,
+                      stacklevel=3)
+        sdf = model.write_drake_model(cache_dir() / "objects", collision="convex_hull",
+                                      hydroelastic=object_hydroelastic_mode("convex_hull"))
+    return model, sdf
+
+
 def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> GraspStation:
     """Builds the simulated grasp station for `scenario` (for a real hand: `MakeHardwareStation`).
 
@@ -162,19 +183,7 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
 
     _add_table(plant, scenario.table)
     hand = AddShadowHand(plant)
-    model = resolve_object(scenario.object, scale=scenario.object_scale)
-    collision = object_collision_mode(scenario, model)
-    try:
-        sdf = model.write_drake_model(cache_dir() / "objects", collision=collision,
-                                      hydroelastic=object_hydroelastic_mode(collision))
-    except ConvexDecompositionError as err:
-        if scenario.object_collision != "auto":
-            raise
-        # A mesh CoACD cannot decompose still gets a body: its hull (its cavities and holes close).
-        warnings.warn(f"{model.name}: {err}; using its convex hull as collision geometry", RuntimeWarning,
-                      stacklevel=2)
-        sdf = model.write_drake_model(cache_dir() / "objects", collision="convex_hull",
-                                      hydroelastic=object_hydroelastic_mode("convex_hull"))
+    model, sdf = write_object_model(scenario)
     Parser(plant, "object").AddModels(str(sdf))
     ApplyHandCollisionFilters(hand, scene_graph)
     if scenario.contact == "point":

@@ -2,8 +2,9 @@
 
 `ContactIK.solve` puts the origin of each requested pad frame on its target point (world frame W, m; a box
 of half-width `pad_tolerance`), keeps the palm within `orientation_tolerance` (rad) of a template rotation
-R_WP, and otherwise stays as close as it can to a nominal set of the 22 joints (quadratic cost; the
-6-DoF root is free). Drake's `InverseKinematics` on the kinematic hand, solved by SNOPT.
+R_WP, and otherwise stays as close as it can to a nominal set of the 22 joints (quadratic cost, 1 per
+rad^2; the 6-DoF root is free, or with `root_position_weight` its position is pulled towards the start's,
+that weight per m^2). Drake's `InverseKinematics` on the kinematic hand, solved by SNOPT.
 
 The result is the grasp state where the pads meet the surface; the sequencer adds the squeeze. Both the
 heuristic proposer (its contacts: the cloud's extreme points) and the contact-map proposer (its contacts:
@@ -58,11 +59,13 @@ class ContactIK:
         self.spec = self.kin.spec
         self.config = (config or ContactIKConfig()).validate()
 
-    def solve(self, targets_W: dict[int, np.ndarray], R_WP: RotationMatrix, initial: HandState) -> HandState:
+    def solve(self, targets_W: dict[int, np.ndarray], R_WP: RotationMatrix, initial: HandState, *,
+              root_position_weight: float = 0.0) -> HandState:
         """The hand state (W) with pad k's frame origin at `targets_W[k]` for each key k (pad ids 1..6).
 
         R_WP: the palm's template rotation; initial: the start of the solve, whose 22 joints are also the
-        nominal the cost pulls towards. Raises ContactIKError if the constraints are not met, ValueError for
+        nominal the cost pulls towards; root_position_weight (per m^2, >= 0): the pull of the palm's position
+        towards the start's (0: free). Raises ContactIKError if the constraints are not met, ValueError for
         an unknown pad id or a non-finite target.
         """
         cfg = self.config
@@ -72,6 +75,8 @@ class ContactIK:
                 raise ValueError(f"ContactIK: unknown pad id {pad}")
             if not np.all(np.isfinite(p)):
                 raise ValueError(f"ContactIK: the target of pad {pad} is not finite: {p}")
+        if not (np.isfinite(root_position_weight) and root_position_weight >= 0):
+            raise ValueError(f"ContactIK: root_position_weight must be finite and >= 0, got {root_position_weight}")
         kin.set_state(initial)
         ik = InverseKinematics(kin.plant, kin.context, with_joint_limits=True)
         prog = ik.get_mutable_prog()
@@ -84,7 +89,9 @@ class ContactIK:
                                     cfg.orientation_tolerance)
         q0 = kin.plant.GetPositions(kin.context)
         w = np.full(len(q0), 1.0)
-        w[kin.hand.root_q_indices()] = 0.0
+        root = kin.hand.root_q_indices()
+        w[root] = 0.0
+        w[root[:3]] = root_position_weight  # root_x, root_y, root_z: the palm origin in the root chart
         prog.AddQuadraticErrorCost(np.diag(w), q0, ik.q())
         result = SnoptSolver().Solve(prog, q0)
         q = result.GetSolution(ik.q())

@@ -4,8 +4,9 @@ A contact map M labels each cloud point with a pad id (0 = no contact, 1..5 fing
 6 palm; `hand.spec`). `ContactMapDecoder.targets` turns M into one target per pad: the cloud point nearest
 the centroid of the pad's region (regions of fewer than `min_region_points` points are noise and ignored),
 so the target lies on the observed surface. `ContactMapDecoder.decode` then solves `planning.contact_ik`
-from a guess (its palm rotation the template, its joints the nominal), so the map decides *where* the pads
-touch and the guess *how* the hand is shaped around them. The result is the pre-squeeze grasp state, as
+from a guess (its palm rotation the template, its joints the nominal, with `root_position_weight` its palm
+position pulled to), so the map decides *where* the pads touch and the guess *how* the hand is shaped
+around them. The result is the pre-squeeze grasp state, as
 the heuristic proposer's.
 
 `map_around_grasp` is the map conditioned on a coarse grasp: each pad's region is the points within
@@ -35,11 +36,17 @@ class MapDecoderConfig:
     min_region_points: int = 3
     #: the palm (pad 6) is a target too when the map labels it (False: only fingertips and thumb).
     use_palm: bool = False
+    #: per m^2: the IK's pull of the palm position towards the guess's (`ContactIK.solve`); 0: the palm is free
+    #: (the deployed coarse grasps: the pose generator's palm is no better than the mean pose, docs/first_grasp.md).
+    root_position_weight: float = 0.0
     ik: ContactIKConfig = field(default_factory=ContactIKConfig)
 
     def validate(self) -> "MapDecoderConfig":
         if self.min_region_points < 1:
             raise ValueError(f"MapDecoderConfig.min_region_points must be >= 1, got {self.min_region_points}")
+        if not (np.isfinite(self.root_position_weight) and self.root_position_weight >= 0):
+            raise ValueError(f"MapDecoderConfig.root_position_weight must be finite and >= 0, got "
+                             f"{self.root_position_weight}")
         self.ik.validate()
         return self
 
@@ -78,7 +85,13 @@ class ContactMapDecoder:
         targets = self.targets(cloud, labels)
         if not targets:
             raise ValueError("ContactMapDecoder: the contact map labels no pad region (every point 'no contact')")
-        return self.ik.solve(targets, guess.X_AP().rotation(), guess)
+        return self.place(targets, guess)
+
+    def place(self, targets: dict[int, np.ndarray], guess: HandState) -> HandState:
+        """The IK grasp with pad k on `targets[k]`, from and shaped like `guess` (its palm rotation the template;
+        `ContactIKError` if no configuration reaches them)."""
+        return self.ik.solve(targets, guess.X_AP().rotation(), guess,
+                             root_position_weight=self.config.root_position_weight)
 
 
 def map_around_grasp(cloud: np.ndarray, probabilities: np.ndarray, pad_positions: np.ndarray, *,
