@@ -789,11 +789,13 @@ def _fallen_over(xyz, rgb):
     return np.column_stack([rel[:, 0] + 0.02, -rel[:, 2], rel[:, 1] + 0.03]), rgb
 
 
-@pytest.mark.parametrize("turned_over_check", [False, True])
-def test_a_drop_that_turns_the_object_over_is_regrasped_by_the_proposer_and_lifted_back_up(turned_over_check):
+@pytest.mark.parametrize("turned_over_check,min_change", [(False, 0.02), (True, 0.05), (True, 0.02)])
+def test_a_drop_that_turns_the_object_over_is_regrasped_by_the_proposer_and_lifted_back_up(turned_over_check,
+                                                                                          min_change):
     judge, corrector = RecordingJudge(0.9), ShiftCorrector(step=(0.0, 0.0, 0.004))
     config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1,
-                              lift_check_regrasp="look_correct", propose_when_turned_over=turned_over_check)
+                              lift_check_regrasp="look_correct", propose_when_turned_over=turned_over_check,
+                              turned_over_min_height_change=min_change)
     sequencer = dataclasses.replace(FAST_SEQUENCER, regain_rest_height=True)
     status, log, desired, _ = run_real_loop(judge, corrector, config, 5.0, moved=(MOVED_AT, _fallen_over),
                                             sequencer=sequencer)
@@ -801,6 +803,9 @@ def test_a_drop_that_turns_the_object_over_is_regrasped_by_the_proposer_and_lift
     assert len(look) == 1
     if not turned_over_check:  # the correction from the touch of the standing box, whatever the new cloud shows
         assert look[0]["action"] == "regrasp" and "height_change" not in look[0]
+        return
+    if min_change > 0.04:  # 10 cm tall -> 6 cm is -40%, but only 4 cm: below this bound, not turned over
+        assert look[0]["action"] == "regrasp" and look[0]["height_change"] == pytest.approx(-0.4, abs=0.02)
         return
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     assert look[0]["action"] == "propose" and "turned over" in look[0]["reason"], look[0]

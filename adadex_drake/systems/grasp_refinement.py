@@ -127,11 +127,13 @@ class RefinementConfig:
     # out after the lift has stopped. Off: the lift only.
     lift_check_hold: bool = False
     # With "look_correct": when the cloud seen after the drop is taller or shorter than the cloud the touch was
-    # judged on by more than `turned_over_height_change` (a fraction of that height), the drop turned the object
-    # over, and a correction from the touch of the object as it stood means nothing: the re-grasp is the
+    # judged on by more than `turned_over_height_change` (a fraction of that height) and by at least
+    # `turned_over_min_height_change` (m: a flat tool tilting on its handle is not turned over), the drop turned
+    # the object over, and a correction from the touch of the object as it stood means nothing: the re-grasp is the
     # proposer's grasp on the new cloud (PROPOSE). Off: the correction whatever the new cloud looks like.
     propose_when_turned_over: bool = False
     turned_over_height_change: float = 0.25
+    turned_over_min_height_change: float = 0.02
 
     def __post_init__(self):
         self.validate()
@@ -154,6 +156,9 @@ class RefinementConfig:
         if self.lift_check_regrasp not in LIFT_CHECK_REGRASPS:
             raise ValueError(f"RefinementConfig.lift_check_regrasp must be one of {LIFT_CHECK_REGRASPS}, got "
                              f"{self.lift_check_regrasp!r}")
+        if not self.turned_over_min_height_change >= 0.0:
+            raise ValueError(f"RefinementConfig.turned_over_min_height_change must be >= 0, got "
+                             f"{self.turned_over_min_height_change}")
         if not 0.0 < self.turned_over_height_change < 1.0:
             raise ValueError(f"RefinementConfig.turned_over_height_change must lie in (0, 1), got "
                              f"{self.turned_over_height_change}")
@@ -186,12 +191,12 @@ class RefinementMemory:
                                    log=list(self.log), grasps_W=list(self.grasps_W), errors=list(self.errors))
 
 
-def height_change(xyz_before: np.ndarray, xyz_after: np.ndarray) -> float:
-    """The relative change of a cloud's vertical extent (max z - min z, W): after / before - 1. A bottle that
-    fell on its side: about -0.6; an object that slid or turned about the vertical: about 0."""
+def height_change(xyz_before: np.ndarray, xyz_after: np.ndarray) -> tuple[float, float]:
+    """How a cloud's vertical extent (max z - min z, W) changed: (after / before - 1, after - before in m). A
+    bottle that fell on its side: about (-0.6, -0.1 m); an object that slid or turned about the vertical: 0."""
     h0 = float(np.ptp(np.asarray(xyz_before)[:, 2]))
     h1 = float(np.ptp(np.asarray(xyz_after)[:, 2]))
-    return h1 / max(h0, 1e-6) - 1.0
+    return h1 / max(h0, 1e-6) - 1.0, h1 - h0
 
 
 class _SharedCloud(tuple):
@@ -509,13 +514,15 @@ class GraspRefinement(VisuoTactileInputs):
         if self.config.lift_check_regrasp == "look_propose":
             memory.iteration = k + 1
             return fallback("looked again after the drop: the proposer's grasp on the new cloud")
-        if self.config.propose_when_turned_over and before is not None:
-            change = height_change(before[0], memory.cloud[0])
+        cfg = self.config
+        if cfg.propose_when_turned_over and before is not None:
+            change, metres = height_change(before[0], memory.cloud[0])
             entry["height_change"] = change
-            if abs(change) > self.config.turned_over_height_change:
+            if abs(change) > cfg.turned_over_height_change and abs(metres) >= cfg.turned_over_min_height_change:
                 memory.iteration = k + 1
-                return fallback(f"looked again after the drop: the cloud's height changed by {change:+.0%}, the "
-                                "object turned over: the proposer's grasp on the new cloud")
+                return fallback(f"looked again after the drop: the cloud's height changed by {change:+.0%} "
+                                f"({100 * metres:+.1f} cm), the object turned over: the proposer's grasp on the "
+                                "new cloud")
         # status.target is still the grasp whose lift was dropped: the look's queue plans no new grasp.
         decision = self._correct(memory, entry, memory.prelift.value, status.target,
                                  "looked again after the drop: the correction in the new cloud's frame", fallback,
