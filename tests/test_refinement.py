@@ -824,7 +824,8 @@ def test_the_lift_extension_is_capped_and_off_by_default():
     judge = RecordingJudge(0.9)
     config = RefinementConfig(lift_check=True, lift_check_min_pads=3, max_iterations=1,
                               lift_check_regrasp="look_propose")
-    capped = dataclasses.replace(FAST_SEQUENCER, regain_rest_height=True, max_lift_extension=0.005)
+    capped = dataclasses.replace(FAST_SEQUENCER, regain_rest_height=True, min_lift_extension=0.0,
+                                 max_lift_extension=0.005)
     status, _, desired, _ = run_real_loop(judge, ShiftCorrector(), config, 5.0, moved=(MOVED_AT, _fallen_over),
                                           sequencer=capped)
     assert status.mode == Mode.DONE and status.lift_extension == pytest.approx(0.005)
@@ -835,6 +836,11 @@ def test_the_lift_extension_is_capped_and_off_by_default():
     np.testing.assert_allclose(desired.p - plain.closed.p, [0.0, 0.0, FAST_SEQUENCER.lift_height], atol=1e-9)
     with pytest.raises(ValueError, match="max_lift_extension"):
         SequencerConfig(max_lift_extension=-0.01)
+    # A sink below min_lift_extension is the clouds' noise: the lift stays lift_height.
+    deadband = dataclasses.replace(FAST_SEQUENCER, regain_rest_height=True, min_lift_extension=0.05)
+    status, _, desired, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), config, 5.0,
+                                          moved=(MOVED_AT, _fallen_over), sequencer=deadband)
+    assert status.mode == Mode.DONE and status.lift_extension == 0.0
     with pytest.raises(ValueError, match="turned_over_height_change"):
         RefinementConfig(turned_over_height_change=1.5)
 

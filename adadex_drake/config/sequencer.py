@@ -56,9 +56,11 @@ class SequencerConfig:
     look_time: float = 0.5
     # After a look (REOBSERVE), lift farther by as much as the object's cloud now rests lower than the cloud
     # at the start (its centroid's height, at most `max_lift_extension` m): the lift's goal is the object
-    # `lift_height` above where it stood, and a drop that turned a bottle over left it lower. Off: every
-    # lift is `lift_height`. (A method sets it; the success criterion is unchanged: `eval.success`.)
+    # `lift_height` above where it stood, and a drop that turned a bottle over left it lower. A sink below
+    # `min_lift_extension` is the clouds' noise (an object that slid), and the lift stays `lift_height`. Off:
+    # every lift is `lift_height`. (A method sets it; the success criterion is unchanged: `eval.success`.)
     regain_rest_height: bool = False
+    min_lift_extension: float = 0.01
     max_lift_extension: float = 0.1
     reach: ReachConfig = field(default_factory=ReachConfig)
 
@@ -75,7 +77,8 @@ class SequencerConfig:
             raise ValueError("SequencerConfig.look_time must be > 0")
         if self.lift_height < 0:
             raise ValueError("SequencerConfig.lift_height must be >= 0")
-        if not self.max_lift_extension >= 0:
-            raise ValueError(f"SequencerConfig.max_lift_extension must be >= 0, got {self.max_lift_extension}")
+        if not 0 <= self.min_lift_extension <= self.max_lift_extension:
+            raise ValueError(f"SequencerConfig: need 0 <= min_lift_extension ({self.min_lift_extension}) <= "
+                             f"max_lift_extension ({self.max_lift_extension})")
         self.reach.validate()
         return self

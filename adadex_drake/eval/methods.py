@@ -419,7 +419,7 @@ def _registry() -> dict[str, MethodSpec]:
                               lift_check_hold=True),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-topple-check", "as adadexgrasp-carry-check; when the drop turned the object over "
-                   "(the cloud seen again is more than 25% taller or shorter) the re-grasp is the proposer's grasp "
+                   "(the cloud seen again is more than 25% and 2 cm lower) the re-grasp is the proposer's grasp "
                    "on the new cloud instead of the correction from the touch of the object as it stood "
                    "(RefinementConfig.propose_when_turned_over), and after a look the lift goes farther by as "
                    "much as the object now rests lower (SequencerConfig.regain_rest_height)",

@@ -21,7 +21,7 @@ LOOK_AGAIN instead: the sequencer sets the object down, takes the hand out of th
 in REOBSERVE; there the refinement latches the cloud it sees now (the frame C of every later judgement)
 and decides PROPOSE (the proposer's first grasp on that cloud) or REGRASP at the corrector's proposal from
 the pre-lift touch, placed in the new cloud's frame C. Either counts in k. With ``propose_when_turned_over``
-"look_correct" proposes instead when the new cloud's height differs from the old one's by more than
+"look_correct" proposes instead when the new cloud is lower than the old one by more than
 ``turned_over_height_change`` (the drop turned the object over: a bottle lying on its side).
 
 With ``final_grasp: best`` the
@@ -126,8 +126,8 @@ class RefinementConfig:
     # Watch the hold too (the object carried at the top for SequencerConfig.hold_time): objects that slide
     # out after the lift has stopped. Off: the lift only.
     lift_check_hold: bool = False
-    # With "look_correct": when the cloud seen after the drop is taller or shorter than the cloud the touch was
-    # judged on by more than `turned_over_height_change` (a fraction of that height) and by at least
+    # With "look_correct": when the cloud seen after the drop is lower than the cloud the touch was judged on
+    # by more than `turned_over_height_change` (a fraction of that height) and by at least
     # `turned_over_min_height_change` (m: a flat tool tilting on its handle is not turned over), the drop turned
     # the object over, and a correction from the touch of the object as it stood means nothing: the re-grasp is the
     # proposer's grasp on the new cloud (PROPOSE). Off: the correction whatever the new cloud looks like.
@@ -518,7 +518,7 @@ class GraspRefinement(VisuoTactileInputs):
         if cfg.propose_when_turned_over and before is not None:
             change, metres = height_change(before[0], memory.cloud[0])
             entry["height_change"] = change
-            if abs(change) > cfg.turned_over_height_change and abs(metres) >= cfg.turned_over_min_height_change:
+            if change < -cfg.turned_over_height_change and metres <= -cfg.turned_over_min_height_change:
                 memory.iteration = k + 1
                 return fallback(f"looked again after the drop: the cloud's height changed by {change:+.0%} "
                                 f"({100 * metres:+.1f} cm), the object turned over: the proposer's grasp on the "

@@ -415,7 +415,8 @@ class GraspSequencer(LeafSystem):
             memory.planner = self._planner_for(context, xyz_W)
             if self.config.regain_rest_height and memory.rest_height is not None and len(xyz_W):
                 sunk = memory.rest_height - float(np.mean(xyz_W[:, 2]))
-                memory.status.lift_extension = float(np.clip(sunk, 0.0, self.config.max_lift_extension))
+                extension = min(sunk, self.config.max_lift_extension) if sunk >= self.config.min_lift_extension else 0.0
+                memory.status.lift_extension = float(extension)
             segments = self._grasp_segments(memory.planner, desired, target, memory)
             memory.status.regrasps += 1
             self._start_queue(memory, t, desired, segments)
