@@ -128,6 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     for check in result.extras.get("lift_checks", []):  # RefinementConfig.lift_check alarms (none by default)
         print(f"lift check at {check['time']:.2f} s ({check['stage']}): {check['pads_pressing']} pad(s) pressing "
               f"-> {check['action']}")
+    for look in result.extras.get("looks", []):  # after a lift check's look again: the re-grasp decided
+        change = "" if look["height_change"] is None else f", the cloud's height {look['height_change']:+.0%}"
+        print(f"looked again at {look['time']:.2f} s{change} -> {look['action']}")
+    if result.extras.get("lift_extension"):
+        print(f"lifts after the look {100 * result.extras['lift_extension']:.1f} cm farther (the object rests lower)")
     for err in result.extras.get("refinement_errors", []):  # the loop lifted instead: say why, loudly
         print(f"closed-loop error at iteration {err['iteration']} ({err['time']:.2f} s), {err['component']}: "
               f"{err['error']}", file=sys.stderr)

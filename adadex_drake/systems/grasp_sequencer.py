@@ -18,7 +18,10 @@ re-grasps as above. LOOK_AGAIN aborts the lift the same way, but after the retre
 ``SequencerConfig.look_position`` (out of the cameras' view of the object), waits ``look_time`` for the
 dropped object to come to rest and enters REOBSERVE, where it waits for a decision on the cloud seen now:
 REGRASP at s_new, or PROPOSE (the `target_grasp` input, which the proposer recomputes from that cloud).
-Either is planned with a new reach planner built on that cloud. Unconnected, REOBSERVE proposes.
+Either is planned with a new reach planner built on that cloud. Unconnected, REOBSERVE proposes. With
+``SequencerConfig.regain_rest_height`` the lifts after a look go farther by as much as that cloud's
+centroid rests lower than the first cloud's (a bottle that fell on its side: 3.5 cm;
+``SequencerStatus.lift_extension``).
 """
 
 
