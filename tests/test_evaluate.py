@@ -127,6 +127,28 @@ def test_each_objects_model_is_written_once_before_the_trials(tmp_path, monkeypa
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "cache" / "objects").glob("*/*.sdf")} == sdfs
 
 
+def test_a_scenario_setting_added_since_a_run_at_its_default_keeps_the_run_comparable():
+    """comparable_settings reads each saved scenario with today's defaults: a folder written before a
+    sequencer option existed merges with one written after (the option at its default), not with another value."""
+    import hashlib
+
+    from pydrake.common.yaml import yaml_dump_typed
+
+    from adadex_drake.config.scenario import load_scenario
+    from adadex_drake.eval.protocol import comparable_settings
+    now = yaml_dump_typed(load_scenario())
+    older = "\n".join(line for line in now.split("\n") if "regain_rest_height" not in line)
+    assert older != now
+    saved = {"scenario_yaml": older, "scenario_sha256": hashlib.sha256(older.encode()).hexdigest()}
+    current = {"scenario_yaml": now, "scenario_sha256": hashlib.sha256(now.encode()).hexdigest()}
+    assert comparable_settings(saved) == comparable_settings(current)
+    other = now.replace("regain_rest_height: false", "regain_rest_height: true")
+    assert other != now and comparable_settings({"scenario_yaml": other}) != comparable_settings(current)
+    gone = now + "no_such_setting: 1\n"  # a field since removed: compared as the raw text, so never equal
+    raw = hashlib.sha256(gone.encode()).hexdigest()
+    assert comparable_settings({"scenario_yaml": gone, "scenario_sha256": raw})["scenario_sha256"] == raw
+
+
 def test_a_run_is_not_resumed_or_merged_on_a_changed_mesh_file(tmp_path):
     """Mesh files are recorded with the SHA-256 of their bytes: resuming into a folder, or merging folders,
     whose runs saw another file under the same path is refused, where it would mix two objects."""

@@ -340,9 +340,27 @@ class EvalConfig:
 
 
 def comparable_settings(saved: dict) -> dict:
-    """The `COMPARABLE` fields of a saved config.json; a field newer than the file has its default there."""
+    """The `COMPARABLE` fields of a saved config.json; a field newer than the file has its default there.
+    The scenario's digest is that of its YAML read with today's `Scenario` defaults and written again, so a
+    scenario setting added since the file was written (at its default) does not make its trials another run's."""
     defaults = EvalConfig().as_json()
-    return {k: saved.get(k, defaults[k]) for k in COMPARABLE}
+    out = {k: saved.get(k, defaults[k]) for k in COMPARABLE}
+    if saved.get("scenario_yaml") is not None:
+        out["scenario_sha256"] = _normalized_scenario_digest(saved["scenario_yaml"], out["scenario_sha256"])
+    return out
+
+
+def _normalized_scenario_digest(text: str, raw_digest: str) -> str:
+    """SHA-256 of `text` loaded as a `Scenario` over its defaults and dumped; `raw_digest` when it no longer
+    loads (a field since removed: another scenario)."""
+    from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+    from adadex_drake.config.scenario import Scenario
+    try:
+        scenario = yaml_load_typed(schema=Scenario, data=text, defaults=Scenario())
+    except Exception:  # noqa: BLE001 - any parse failure means "not today's scenario": compare the raw text
+        return raw_digest
+    return hashlib.sha256(yaml_dump_typed(scenario).encode()).hexdigest()
 
 
 def check_resumable(out: Path, cfg: EvalConfig) -> dict | None:
