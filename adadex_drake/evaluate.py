@@ -151,6 +151,7 @@ def _run(argv) -> int:
         error_text,
         has_error,
         merged_config,
+        one_task_per_object,
         plan_trials,
         run_trials,
     )
@@ -232,8 +233,9 @@ def _run(argv) -> int:
           f"trials: {len(trials) - len(todo)} already done, {len(todo)} to run ({args.contact} contact, {where}, "
           f"seed {args.seed}) -> {out}")
     if tasks and not args.ray:  # each object's model once, before the trials (Ray workers keep their own caches)
-        for built in tqdm(build_object_models(tasks, workers=args.workers), total=len({
-                (t.object_spec, t.scale) for t in todo}), unit="object", desc="object models", dynamic_ncols=True):
+        objects_todo = one_task_per_object(tasks)
+        for built in tqdm(build_object_models(objects_todo, workers=args.workers), total=len(objects_todo),
+                          unit="object", desc="object models", dynamic_ncols=True):
             if built["error"]:
                 tqdm.write(f"object {built['object']}: its model could not be written ({built['error']}); its "
                            "trials will record the error")

@@ -259,26 +259,30 @@ def run_trials(tasks: list[TrialTask], *, workers: int = 1, ray_address: str | N
 
 def build_object_model(task: TrialTask) -> dict:
     """Writes (or finds in the cache) the Drake model of the task's object, as its trials' stations will
-    (`diagrams.station.write_object_model`). Returns {"object", "seconds", "error"}; an error is returned, not
-    raised: every trial of that object builds its station again and records the failure itself."""
+    (`diagrams.station.write_object_model`). Returns {"object", "error"}; an error is returned, not raised:
+    every trial of that object builds its station again and records the failure itself."""
     from adadex_drake.diagrams.station import write_object_model
-    t0 = time.perf_counter()
     try:
         write_object_model(_scenario_for(task))
         error = ""
     except Exception as e:  # recorded by the trials (see above)
         error = f"{type(e).__name__}: {e}"
-    return {"object": task.trial.object_spec, "seconds": time.perf_counter() - t0, "error": error}
+    return {"object": task.trial.object_spec, "error": error}
 
 
-def build_object_models(tasks: list[TrialTask], *, workers: int = 1):
-    """`build_object_model` once per distinct object (spec and scale) of `tasks`, different objects in
-    parallel over `workers` processes, yielding each result as it finishes. Run before the trials, so that two
-    workers never decompose the same mesh at once (a fine real mesh's convex decomposition takes minutes)."""
+def one_task_per_object(tasks: list[TrialTask]) -> list[TrialTask]:
+    """The first task of each distinct object (mesh spec and scale) among `tasks`, in their order."""
     firsts = {}
     for t in tasks:
         firsts.setdefault((t.trial.object_spec, t.trial.scale), t)
-    todo = list(firsts.values())
+    return list(firsts.values())
+
+
+def build_object_models(tasks: list[TrialTask], *, workers: int = 1):
+    """`build_object_model` for each of `one_task_per_object(tasks)`, different objects in parallel over
+    `workers` processes, yielding each result as it finishes. Run before the trials, so that two workers
+    never decompose the same mesh at once (a fine real mesh's convex decomposition takes minutes)."""
+    todo = one_task_per_object(tasks)
     if workers <= 1:
         for t in todo:
             yield build_object_model(t)

@@ -511,10 +511,10 @@ class GraspRefinement(VisuoTactileInputs):
             entry.update(action="propose", reason="no cloud after the drop")
             return _decision_vector(Decision.PROPOSE)
         fallback = _lifting(memory, entry, Decision.PROPOSE, action="propose")
-        if self.config.lift_check_regrasp == "look_propose":
+        cfg = self.config
+        if cfg.lift_check_regrasp == "look_propose":
             memory.iteration = k + 1
             return fallback("looked again after the drop: the proposer's grasp on the new cloud")
-        cfg = self.config
         if cfg.propose_when_turned_over and before is not None:
             change, metres = height_change(before[0], memory.cloud[0])
             entry["height_change"] = change

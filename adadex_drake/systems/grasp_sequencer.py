@@ -416,7 +416,7 @@ class GraspSequencer(LeafSystem):
             target = HandState.from_vector(vector).clamped(self.spec)
             xyz_W = self._cloud.Eval(context).xyzs().T
             memory.planner = self._planner_for(context, xyz_W)
-            if self.config.regain_rest_height and memory.rest_height is not None and len(xyz_W):
+            if self.config.regain_rest_height and memory.rest_height is not None:  # the planner refused < 4 points
                 sunk = memory.rest_height - float(np.mean(xyz_W[:, 2]))
                 extension = min(sunk, self.config.max_lift_extension) if sunk >= self.config.min_lift_extension else 0.0
                 memory.status.lift_extension = float(extension)
