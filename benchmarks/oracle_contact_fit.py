@@ -12,7 +12,10 @@ good map into a grasp that lifts. For every scene (object, placement) of the cho
    grasp is executed, from the successful grasp perturbed by the data engine's perturbation noise
    ("perturbed") and, for the synthesized maps, from the heuristic grasp ("cold": it knows nothing of the
    map's grasp). With `--decoder ik --root-weights 0,W,...` each map is decoded with each pull of the palm
-   towards the start (`MapDecoderConfig.root_position_weight`), all from the same perturbed start.
+   towards the start (`MapDecoderConfig.root_position_weight`), all from the same perturbed start; with
+   `--ik-variants` (YAML: name -> `MapDecoderConfig` fields) with each of those settings too;
+5. with `--undecoded`, the perturbed start itself is executed as well ("perturbed_undecoded"): what the
+   decoder adds over the start it was given.
 
 It prints the lift rate of each, on the scenes where a map exists, and writes the rows as JSON lines
 (resumable: finished scenes are skipped). Point contact, the collection stage timings.
@@ -33,7 +36,8 @@ from scene_runs import done_scenes, run_scenes, scene_rows
 
 
 def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synth_run: int, maps: int,
-              fit_config_yaml: str = "", decoder: str = "fit", root_weights: tuple = (0.0,)) -> dict:
+              fit_config_yaml: str = "", decoder: str = "fit", root_weights: tuple = (0.0,),
+              ik_variants_yaml: str = "", undecoded: bool = False, cold: bool = True) -> dict:
     import torch
 
     from adadex_drake.config.scenario import load_scenario
@@ -87,7 +91,10 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             if rec is not None and rec.success:
                 successes.append(rec)
     fitter = ContactMapFitter(config=load_fit_config(fit_config_yaml)) if decoder == "fit" else None
-    ik_decoders = {w: ContactMapDecoder(MapDecoderConfig(root_position_weight=w)) for w in root_weights}
+    ik_decoders = {"" if not w else f"_w{w:g}": ContactMapDecoder(MapDecoderConfig(root_position_weight=w))
+                   for w in root_weights}
+    ik_decoders.update({f"_{name}": ContactMapDecoder(config)
+                        for name, config in load_ik_variants(ik_variants_yaml).items()})
     table_z_C = scenario.table.top_z - float(obs.p_WC[2])
     sources = [("synthesis", rec) for rec in successes[:maps]]
     if row["heuristic"]:  # the heuristic's own map: can the decoder give back a grasp that robust?
@@ -97,20 +104,24 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
         target_C = HandState.from_vector(rec.target)
         entry = {"source": source, "pads": [int(k) for k in np.unique(labels) if k > 0], "source_touch": _touch(rec)}
         starts = {"perturbed": perturb(target_C, rng, PerturbationConfig())}
-        if heuristic_W is not None and source == "synthesis":
+        if cold and heuristic_W is not None and source == "synthesis":
             starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
-        weights = (None,) if fitter is not None else root_weights  # the fit has no root pull
-        runs = [(name if not w else f"{name}_w{w:g}", start_C, w) for name, start_C in starts.items() for w in weights]
-        for name, start_C, weight in runs:
+        variants = ("",) if fitter is not None else tuple(ik_decoders)  # the fit has no variants
+        runs = [(name + v, start_C, v) for name, start_C in starts.items() for v in variants]
+        if undecoded:
+            runs.append(("perturbed_undecoded", starts["perturbed"], None))
+        for name, start_C, variant in runs:
             t0 = time.perf_counter()
             fit = None
             try:
-                if fitter is not None:
+                if variant is None:
+                    best_C = start_C
+                elif fitter is not None:
                     fit = fitter.fit(cloud_C, labels, start_C.to_vector()[None], table_z=table_z_C,
                                      seed=int(rng.integers(2**31)))
                     best_C = HandState.from_vector(fit.states[0])
                 else:
-                    best_C = ik_decoders[weight].decode(cloud_C, labels, start_C)
+                    best_C = ik_decoders[variant].decode(cloud_C, labels, start_C, table_z=table_z_C)
             except (ValueError, ContactIKError) as e:
                 entry[name] = None
                 row["errors"].append(f"fit {name}: {e}")
@@ -124,12 +135,41 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
             if fit is not None:
                 entry[f"{name}_terms"] = {k: float(v[0]) for k, v in fit.terms.items()}
                 entry[f"{name}_map_m"] = float(fit.terms["map"][0]) / max(1, int(fit.pads.sum()))
+            if fit is None:  # the synthesis energy's terms of the executed grasp, the map's pads in contact
+                entry[f"{name}_terms"] = _energy_terms(cloud_C, labels, best_C, table_z_C)
             entry[f"{name}_start_pos_err_m"] = float(np.linalg.norm(start_C.p - target_C.p))
             entry[f"{name}_fit_pos_err_m"] = float(np.linalg.norm(best_C.p - target_C.p))
         row["maps"].append(entry)
     row["synthesized_run"] = len(order)
     row["synthesized_lifted"] = len(successes)
     return row
+
+
+def _energy_terms(cloud_C, labels, state_C, table_z_C) -> dict:
+    """name -> value of the synthesis energy's terms (and "energy") of one grasp on the cloud's CloudSDF."""
+    from adadex_drake.planning.cloud_sdf import CloudSDF
+    from adadex_drake.planning.map_decoder import ContactMapDecoder
+    decoder = ContactMapDecoder()
+    targets = decoder.targets(cloud_C, labels)
+    energy, terms = decoder.energies(CloudSDF(np.asarray(cloud_C, dtype=float)[:, :3]), [state_C], targets,
+                                     table_z=table_z_C)
+    return {"energy": float(energy[0]), **{k: float(v[0]) for k, v in terms.items()}}
+
+
+def load_ik_variants(text: str) -> dict:
+    """name -> MapDecoderConfig from YAML text mapping names to field overrides, e.g.
+    "{n45: {normal_tolerance: 0.785}, w100n45: {root_position_weight: 100, normal_tolerance: 0.785}}"."""
+    import yaml
+    from pydrake.common.yaml import yaml_load_typed
+
+    from adadex_drake.planning.map_decoder import MapDecoderConfig
+    if not text.strip():
+        return {}
+    entries = yaml.safe_load(text)
+    if not isinstance(entries, dict) or not all(isinstance(v, dict) for v in entries.values()):
+        raise ValueError(f"--ik-variants must map names to MapDecoderConfig fields, got {text!r}")
+    return {str(name): yaml_load_typed(schema=MapDecoderConfig, data=yaml.safe_dump(fields),
+                                       defaults=MapDecoderConfig()).validate() for name, fields in entries.items()}
 
 
 def load_fit_config(text: str):
@@ -171,6 +211,12 @@ def main(argv=None) -> int:
                    help="ik decoder: comma-separated pulls of the palm position towards the start (per m^2, "
                         "MapDecoderConfig.root_position_weight); each is decoded and executed (0: 'perturbed', "
                         "others 'perturbed_wW')")
+    p.add_argument("--ik-variants", default="",
+                   help="ik decoder: more settings, YAML name -> MapDecoderConfig fields, e.g. "
+                        "\"{n45: {normal_tolerance: 0.785}}\" (rows 'perturbed_NAME', 'cold_NAME')")
+    p.add_argument("--undecoded", action="store_true",
+                   help="also execute the perturbed start itself, not decoded ('perturbed_undecoded')")
+    p.add_argument("--no-cold", action="store_true", help="skip the decodes from the heuristic grasp ('cold')")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, required=True, help="JSON lines, one per scene (resumed)")
     args = p.parse_args(argv)
@@ -178,18 +224,28 @@ def main(argv=None) -> int:
     objects = args.objects.split(",") if args.objects else [e.name for e in list_objects(args.split)]
     done = done_scenes(args.out)
     load_fit_config(args.fit_config)  # a bad override fails here, not in every scene
+    try:
+        load_ik_variants(args.ik_variants)
+    except (ValueError, RuntimeError) as e:
+        p.error(str(e))
     root_weights = tuple(float(w) for w in args.root_weights.split(","))
     if any(not (np.isfinite(w) and w >= 0) for w in root_weights):
         p.error(f"--root-weights must be finite and >= 0, got {args.root_weights}")
     tasks = [(o, k, args.seed, args.synth_pool, args.synth_run, args.maps, args.fit_config, args.decoder,
-              root_weights) for k in range(args.placements) for o in objects if (o, k) not in done]
+              root_weights, args.ik_variants, args.undecoded, not args.no_cold)
+             for k in range(args.placements) for o in objects if (o, k) not in done]
     print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
     run_scenes(_task, tasks, args.out, workers=args.workers, describe=lambda row: (
         f"{row['object']} #{row['placement']}: heuristic {row['heuristic']}, "
         f"{row['synthesized_lifted']}/{row['synthesized_run']} synthesized lifted, "
-        f"fits {[(m.get('perturbed'), m.get('cold')) for m in row['maps']]}"))
+        f"lifted per map {[''.join('+' if m[k] else '-' for k in sorted(_decoded_keys(m))) for m in row['maps']]}"))
     summarize(args.out)
     return 0
+
+
+def _decoded_keys(entry: dict) -> list:
+    """The names of an entry's executed grasps ("perturbed", "cold_w100", ...) that have an outcome."""
+    return [k[:-len("_fit_s")] for k in entry if k.endswith("_fit_s") and entry.get(k[:-len("_fit_s")]) is not None]
 
 
 def summarize(path: Path) -> None:

@@ -10,6 +10,7 @@ from pydrake.systems.framework import DiagramBuilder
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.hand.state import HandState
 from adadex_drake.objects import get_object
+from adadex_drake.planning.cloud_sdf import CloudSDF
 from adadex_drake.planning.contact_ik import ContactIK, ContactIKError
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
 from adadex_drake.planning.map_decoder import ContactMapDecoder, MapDecoderConfig, map_around_grasp
@@ -105,6 +106,65 @@ def test_the_root_pull_keeps_the_palm_near_the_guess_with_the_pads_on_the_map(sc
         MapDecoderConfig(root_position_weight=-1.0).validate()
     with pytest.raises(ValueError, match="root_position_weight"):
         free.ik.solve(targets, grasp.X_AP().rotation(), grasp, root_position_weight=float("nan"))
+
+
+def test_contact_ik_turns_a_pad_to_face_the_surface_it_touches(scene):
+    pts, grasp, pads = scene
+    ik = ContactIK()
+    decoder = ContactMapDecoder()
+    targets = {k: pads[k - 1] for k in (2, 5)}
+    normals = decoder.surface_normals(CloudSDF(pts), decoder.targets(pts, _one_hot_map(pts, pads)))
+    start = _perturbed(grasp, [0.01, -0.01, 0.0], 0.2)
+
+    def facing_deg(s):  # angle between each pad's outward normal and the surface's inward normal
+        ik.kin.set_state(s)
+        n_pad = ik.kin.pad_normals()
+        return {k: float(np.degrees(np.arccos(np.clip(-n_pad[k - 1] @ normals[k], -1, 1)))) for k in targets}
+
+    free = facing_deg(ik.solve(targets, start.X_AP().rotation(), start))
+    tolerance = np.deg2rad(min(free.values()) * 0.5)  # tighter than the free solve meets on both pads
+    faced = facing_deg(ik.solve(targets, start.X_AP().rotation(), start,
+                                normals_W={k: normals[k] for k in targets}, normal_tolerance=tolerance))
+    for k in targets:
+        assert faced[k] <= np.degrees(tolerance) + 0.5, (faced, free)
+    assert max(faced.values()) < max(free.values())
+    with pytest.raises(ValueError, match="no target"):
+        ik.solve(targets, start.X_AP().rotation(), start, normals_W={3: normals[2]})
+    with pytest.raises(ValueError, match="non-zero"):
+        ik.solve(targets, start.X_AP().rotation(), start, normals_W={2: np.zeros(3)})
+    with pytest.raises(ValueError, match="normal_tolerance"):
+        ik.solve(targets, start.X_AP().rotation(), start, normals_W={2: normals[2]}, normal_tolerance=0.0)
+    with pytest.raises(ValueError, match="normal_tolerance"):
+        MapDecoderConfig(normal_tolerance=4.0).validate()
+
+
+def test_the_decoder_keeps_the_restart_of_lowest_energy_and_is_repeatable(scene):
+    pts, grasp, pads = scene
+    labels = _one_hot_map(pts, pads)
+    start = _perturbed(grasp, [0.015, -0.01, 0.01], 0.1)
+    single = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0))
+    multi = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, restarts=6, seed=3))
+    targets = multi.targets(pts, labels)
+    one = single.decode(pts, labels, start, table_z=TABLE_Z)
+    best = multi.decode(pts, labels, start, table_z=TABLE_Z)
+    assert np.array_equal(best.to_vector(), multi.decode(pts, labels, start, table_z=TABLE_Z).to_vector())
+    starts = multi.restart_states(start)
+    assert len(starts) == 7 and np.array_equal(starts[0].to_vector(), start.to_vector())
+    assert len({tuple(np.round(s.p, 6)) for s in starts}) == 7  # the draws differ from the guess
+    sdf = CloudSDF(pts)
+    decoded = [single.place(targets, s) for s in starts]
+    energy, terms = multi.energies(sdf, decoded + [one, best], targets, table_z=TABLE_Z)
+    assert set(terms) >= {"penetration", "force_closure", "normal_alignment"}
+    assert energy[-1] == pytest.approx(energy[:-2].min(), rel=1e-5)  # the best of the restarts is kept
+    assert energy[-1] <= energy[-2] + 1e-6  # never worse than the guess's own decode
+    multi.ik.kin.set_state(best)
+    reached = multi.ik.kin.pad_positions()
+    for k, p in targets.items():
+        assert np.abs(reached[k - 1] - p).max() <= multi.config.ik.pad_tolerance + 1e-4
+    with pytest.raises(ValueError, match="restarts"):
+        MapDecoderConfig(restarts=-1).validate()
+    with pytest.raises(ValueError, match="need the object cloud"):
+        multi.place(targets, start)
 
 
 def test_the_map_around_a_grasp_gives_each_pad_one_region_near_it(scene):

@@ -60,13 +60,16 @@ class ContactIK:
         self.config = (config or ContactIKConfig()).validate()
 
     def solve(self, targets_W: dict[int, np.ndarray], R_WP: RotationMatrix, initial: HandState, *,
-              root_position_weight: float = 0.0) -> HandState:
+              root_position_weight: float = 0.0, normals_W: dict[int, np.ndarray] | None = None,
+              normal_tolerance: float = np.pi / 2) -> HandState:
         """The hand state (W) with pad k's frame origin at `targets_W[k]` for each key k (pad ids 1..6).
 
         R_WP: the palm's template rotation; initial: the start of the solve, whose 22 joints are also the
         nominal the cost pulls towards; root_position_weight (per m^2, >= 0): the pull of the palm's position
-        towards the start's (0: free). Raises ContactIKError if the constraints are not met, ValueError for
-        an unknown pad id or a non-finite target.
+        towards the start's (0: free); normals_W: pad id -> the surface's outward unit normal at its target
+        (W): that pad's outward normal (+z of F) is kept within `normal_tolerance` (rad) of its opposite, so
+        the pad faces the surface. Raises ContactIKError if the constraints are not met, ValueError for
+        an unknown pad id or a non-finite target or normal.
         """
         cfg = self.config
         kin = self.kin
@@ -75,6 +78,14 @@ class ContactIK:
                 raise ValueError(f"ContactIK: unknown pad id {pad}")
             if not np.all(np.isfinite(p)):
                 raise ValueError(f"ContactIK: the target of pad {pad} is not finite: {p}")
+        normals_W = normals_W or {}
+        for pad, n in normals_W.items():
+            if pad not in targets_W:
+                raise ValueError(f"ContactIK: a normal for pad {pad}, which has no target")
+            if not (np.all(np.isfinite(n)) and np.linalg.norm(n) > 1e-9):
+                raise ValueError(f"ContactIK: the surface normal of pad {pad} is not a finite non-zero vector: {n}")
+        if not 0.0 < normal_tolerance <= np.pi:
+            raise ValueError(f"ContactIK: normal_tolerance must lie in (0, pi], got {normal_tolerance}")
         if not (np.isfinite(root_position_weight) and root_position_weight >= 0):
             raise ValueError(f"ContactIK: root_position_weight must be finite and >= 0, got {root_position_weight}")
         kin.set_state(initial)
@@ -85,6 +96,10 @@ class ContactIK:
         for pad, p in targets_W.items():
             p = np.asarray(p, dtype=float)
             ik.AddPositionConstraint(kin.hand.pad_frame(int(pad)), np.zeros(3), world, p - tol, p + tol)
+        for pad, n in normals_W.items():
+            n = np.asarray(n, dtype=float)
+            ik.AddAngleBetweenVectorsConstraint(world, -n / np.linalg.norm(n), kin.hand.pad_frame(int(pad)),
+                                                np.array([0.0, 0.0, 1.0]), 0.0, normal_tolerance)
         ik.AddOrientationConstraint(world, R_WP, kin.hand.palm_body.body_frame(), RotationMatrix(),
                                     cfg.orientation_tolerance)
         q0 = kin.plant.GetPositions(kin.context)

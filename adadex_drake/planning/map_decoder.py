@@ -6,8 +6,9 @@ the centroid of the pad's region (regions of fewer than `min_region_points` poin
 so the target lies on the observed surface. `ContactMapDecoder.decode` then solves `planning.contact_ik`
 from a guess (its palm rotation the template, its joints the nominal, with `root_position_weight` its palm
 position pulled to), so the map decides *where* the pads touch and the guess *how* the hand is shaped
-around them. The result is the pre-squeeze grasp state, as
-the heuristic proposer's.
+around them; optionally the pads face the cloud's surface (`normal_tolerance`) and several starts around the
+guess are decoded and ranked by the synthesis energy (`restarts`; both off by default, docs/first_grasp.md).
+The result is the pre-squeeze grasp state, as the heuristic proposer's.
 
 `map_around_grasp` is the map conditioned on a coarse grasp: each pad's region is the points within
 `radius` of that pad in the coarse grasp, weighted by a per-point pad probability (a contact-map model's
@@ -21,9 +22,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from adadex_drake.hand.spec import NUM_PADS
+from adadex_drake.hand.spec import NUM_JOINTS, NUM_PADS
 from adadex_drake.hand.state import HandState
-from adadex_drake.planning.contact_ik import ContactIK, ContactIKConfig
+from adadex_drake.planning.cloud_sdf import CloudSDF
+from adadex_drake.planning.contact_ik import ContactIK, ContactIKConfig, ContactIKError
 
 __all__ = ["ContactMapDecoder", "MapDecoderConfig", "map_around_grasp"]
 
@@ -39,6 +41,22 @@ class MapDecoderConfig:
     #: per m^2: the IK's pull of the palm position towards the guess's (`ContactIK.solve`); 0: the palm is free
     #: (the deployed coarse grasps: the pose generator's palm is no better than the mean pose, docs/first_grasp.md).
     root_position_weight: float = 0.0
+    #: rad: each target pad faces the surface, its outward normal within this angle of the opposite of the
+    #: cloud's outward normal at its target (from the `normal_neighbours` nearest points); 0: no normal
+    #: constraint (the pads' positions only).
+    normal_tolerance: float = 0.0
+    normal_neighbours: int = 16
+    #: starts drawn around the guess besides the guess itself (0: the guess only). Each is decoded by IK and
+    #: the decode of lowest synthesis energy is kept (`data.synthesis.GraspEnergy` on the cloud's
+    #: `CloudSDF`, the map's pads the contact pads: pad gaps, force closure, pads facing the surface,
+    #: penetration of the surface and of the cloud's points, self-penetration, joint limits, the table).
+    restarts: int = 0
+    #: spread of the restarts around the guess: palm position (m), palm rotation (rad), joints (rad);
+    #: drawn from a generator seeded with `seed`, so a decode is a function of its inputs.
+    restart_position_std: float = 0.01
+    restart_rotation_std: float = 0.1
+    restart_joint_std: float = 0.1
+    seed: int = 0
     ik: ContactIKConfig = field(default_factory=ContactIKConfig)
 
     def validate(self) -> "MapDecoderConfig":
@@ -47,6 +65,16 @@ class MapDecoderConfig:
         if not (np.isfinite(self.root_position_weight) and self.root_position_weight >= 0):
             raise ValueError(f"MapDecoderConfig.root_position_weight must be finite and >= 0, got "
                              f"{self.root_position_weight}")
+        if not 0.0 <= self.normal_tolerance <= np.pi:
+            raise ValueError(f"MapDecoderConfig.normal_tolerance must lie in [0, pi], got {self.normal_tolerance}")
+        if self.restarts < 0:
+            raise ValueError(f"MapDecoderConfig.restarts must be >= 0, got {self.restarts}")
+        for name in ("restart_position_std", "restart_rotation_std", "restart_joint_std"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"MapDecoderConfig.{name} must be finite and >= 0, got {v}")
+        if self.normal_neighbours < 3:
+            raise ValueError(f"MapDecoderConfig.normal_neighbours must be >= 3, got {self.normal_neighbours}")
         self.ik.validate()
         return self
 
@@ -77,21 +105,86 @@ class ContactMapDecoder:
                 out[k] = cloud[tree.query(cloud[sel].mean(axis=0))[1]]
         return out
 
-    def decode(self, cloud: np.ndarray, labels: np.ndarray, guess: HandState) -> HandState:
+    def decode(self, cloud: np.ndarray, labels: np.ndarray, guess: HandState, *,
+               table_z: float | None = None) -> HandState:
         """The grasp with each labelled pad on its target, shaped like `guess` (same frame as `cloud`).
 
+        table_z: the table plane's height in that frame (m), for the restarts' ranking (None: no table term).
         Raises ValueError for a map that labels no pad, `ContactIKError` if no configuration reaches it.
         """
         targets = self.targets(cloud, labels)
         if not targets:
             raise ValueError("ContactMapDecoder: the contact map labels no pad region (every point 'no contact')")
-        return self.place(targets, guess)
+        return self.place(targets, guess, cloud=cloud, table_z=table_z)
 
-    def place(self, targets: dict[int, np.ndarray], guess: HandState) -> HandState:
+    def place(self, targets: dict[int, np.ndarray], guess: HandState, *, cloud: np.ndarray | None = None,
+              table_z: float | None = None) -> HandState:
         """The IK grasp with pad k on `targets[k]`, from and shaped like `guess` (its palm rotation the template;
-        `ContactIKError` if no configuration reaches them)."""
-        return self.ik.solve(targets, guess.X_AP().rotation(), guess,
-                             root_position_weight=self.config.root_position_weight)
+        `ContactIKError` if no configuration reaches them). With `normal_tolerance` the pads also face the
+        surface of `cloud` (N, 3), and with `restarts` the decode of lowest energy on it is kept (the cloud is
+        needed for either; table_z as in `decode`)."""
+        cfg = self.config
+        if cfg.normal_tolerance == 0 and cfg.restarts == 0:
+            return self._solve(targets, guess, None)
+        if cloud is None:
+            raise ValueError("ContactMapDecoder.place: normal_tolerance and restarts need the object cloud")
+        sdf = CloudSDF(np.asarray(cloud, dtype=float)[:, :3], normal_neighbours=cfg.normal_neighbours)
+        normals = self.surface_normals(sdf, targets) if cfg.normal_tolerance > 0 else None
+        decoded, failure = [], None
+        for start in self.restart_states(guess):
+            try:
+                decoded.append(self._solve(targets, start, normals))
+            except ContactIKError as e:
+                failure = e
+        if not decoded:
+            raise failure
+        if len(decoded) == 1:
+            return decoded[0]
+        energy, _ = self.energies(sdf, decoded, targets, table_z=table_z)
+        return decoded[int(np.argmin(energy))]
+
+    def restart_states(self, guess: HandState) -> list[HandState]:
+        """The guess, then `restarts` draws around it (palm position, rotation and joints; see the config)."""
+        cfg = self.config
+        rng = np.random.default_rng(cfg.seed)
+        out = [guess]
+        for _ in range(cfg.restarts):
+            ds = np.concatenate([rng.normal(0.0, cfg.restart_position_std, 3),
+                                 rng.normal(0.0, cfg.restart_rotation_std, 3),
+                                 rng.normal(0.0, cfg.restart_joint_std, NUM_JOINTS)])
+            out.append(guess.apply_correction(ds, self.ik.spec))
+        return out
+
+    def energies(self, sdf: CloudSDF, states: list[HandState], targets: dict[int, np.ndarray], *,
+                 table_z: float | None = None) -> tuple[np.ndarray, dict]:
+        """(energy (K,), unweighted terms name -> (K,)): the synthesis energy of each state on `sdf` (the
+        cloud's `CloudSDF`) with the targets' pads as its contact pads (lower is better)."""
+        import torch
+
+        from adadex_drake.data.synthesis import GraspEnergy, SynthesisConfig
+        from adadex_drake.hand.torch_kinematics import TorchHandKinematics
+        kin = TorchHandKinematics(self.ik.spec, dtype=sdf.points.dtype)
+        energy = GraspEnergy(kin, sdf, SynthesisConfig(), sdf.points, table_z)
+        mask = np.zeros((len(states), NUM_PADS), dtype=bool)
+        mask[:, [k - 1 for k in targets]] = True
+        x = torch.as_tensor(np.stack([s.to_vector() for s in states]), dtype=sdf.points.dtype)
+        with torch.no_grad():
+            e, terms, _ = energy(x, torch.as_tensor(mask))
+        return e.double().numpy(), {k: v.double().numpy() for k, v in terms.items()}
+
+    @staticmethod
+    def surface_normals(sdf: CloudSDF, targets: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """pad id -> the cloud's outward unit normal at its target: the `CloudSDF` normal (consistent over the
+        surface, outward on the whole) of the cloud point nearest the target."""
+        points = sdf.points.double().numpy()
+        normals = sdf.normals.double().numpy()
+        tree = cKDTree(points)
+        return {k: normals[tree.query(p)[1]] for k, p in targets.items()}
+
+    def _solve(self, targets, guess: HandState, normals) -> HandState:
+        cfg = self.config
+        return self.ik.solve(targets, guess.X_AP().rotation(), guess, root_position_weight=cfg.root_position_weight,
+                             normals_W=normals, normal_tolerance=cfg.normal_tolerance or np.pi / 2)
 
 
 def map_around_grasp(cloud: np.ndarray, probabilities: np.ndarray, pad_positions: np.ndarray, *,

@@ -184,7 +184,7 @@ class MapGraspProposer:
                 targets = self.decoder.targets(xyz, labels)
                 if not targets:
                     raise ValueError("the map around it labels no pad")
-                return self.decoder.place(targets, s), targets
+                return self.decoder.place(targets, s, cloud=xyz, table_z=self.hypotheses.table_top_z), targets
             except (ValueError, ContactIKError) as e:
                 failures.append(f"{name}: {e}")
                 return None
