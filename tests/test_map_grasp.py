@@ -90,8 +90,8 @@ def test_the_root_pull_keeps_the_palm_near_the_guess_with_the_pads_on_the_map(sc
     pts, grasp, pads = scene
     labels = _one_hot_map(pts, pads)
     start = _perturbed(grasp, [0.02, -0.015, 0.01], 0.15)
-    free = ContactMapDecoder()
-    pulled = ContactMapDecoder(MapDecoderConfig(root_position_weight=1000.0))
+    free = ContactMapDecoder(MapDecoderConfig(opposition_start="off"))  # decoded from the guess
+    pulled = ContactMapDecoder(MapDecoderConfig(root_position_weight=1000.0, opposition_start="off"))
     targets = free.targets(pts, labels)
     offsets = {}
     for name, decoder in (("free", free), ("pulled", pulled)):
@@ -142,8 +142,8 @@ def test_the_decoder_keeps_the_restart_of_lowest_energy_and_is_repeatable(scene)
     pts, grasp, pads = scene
     labels = _one_hot_map(pts, pads)
     start = _perturbed(grasp, [0.015, -0.01, 0.01], 0.1)
-    single = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0))
-    multi = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, restarts=6, seed=3))
+    single = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, opposition_start="off"))
+    multi = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, restarts=6, seed=3, opposition_start="off"))
     targets = multi.targets(pts, labels)
     one = single.decode(pts, labels, start, table_z=TABLE_Z)
     best = multi.decode(pts, labels, start, table_z=TABLE_Z)
@@ -165,6 +165,41 @@ def test_the_decoder_keeps_the_restart_of_lowest_energy_and_is_repeatable(scene)
         MapDecoderConfig(restarts=-1).validate()
     with pytest.raises(ValueError, match="need the object cloud"):
         multi.place(targets, start)
+
+
+def test_the_opposition_start_places_a_thumb_and_finger_map_top_down_from_any_guess(scene):
+    pts, grasp, pads = scene
+    labels = _one_hot_map(pts, pads)
+    far_guess = _perturbed(grasp, [0.03, 0.03, 0.05], 1.2)  # turned 69 deg about z: outside the 25 deg cone
+    plain = ContactMapDecoder(MapDecoderConfig(opposition_start="off"))
+    prefer = ContactMapDecoder()  # the default: "prefer"
+    targets = prefer.targets(pts, labels)
+    assert 5 in targets and {1, 2} & set(targets)
+    start = prefer.opposition_start_state(targets)
+    y_P = start.X_AP().rotation().matrix()[:, 1]
+    np.testing.assert_allclose(y_P, [0.0, 0.0, 1.0], atol=1e-9)  # the palm faces down
+    s = prefer.decode(pts, labels, far_guess)
+    prefer.ik.kin.set_state(s)
+    reached = prefer.ik.kin.pad_positions()
+    for k, p in targets.items():
+        assert np.abs(reached[k - 1] - p).max() <= prefer.config.ik.pad_tolerance + 1e-4
+    facing = np.degrees(np.arccos(np.clip(s.X_AP().rotation().matrix()[2, 1], -1, 1)))
+    assert facing <= np.degrees(prefer.config.ik.orientation_tolerance) + 0.1
+    # From the same guess the plain decoder keeps the guess's turn (or finds nothing within its cone).
+    try:
+        t = plain.decode(pts, labels, far_guess)
+        assert abs((t.X_AP().rotation().inverse() @ far_guess.X_AP().rotation()).ToAngleAxis().angle()) <= \
+            plain.config.ik.orientation_tolerance + 1e-4
+    except ContactIKError:
+        pass
+    # "rank" keeps whichever of the two decodes has the lower synthesis energy.
+    rank = ContactMapDecoder(MapDecoderConfig(opposition_start="rank"))
+    best = rank.decode(pts, labels, far_guess, table_z=TABLE_Z)
+    energy, _ = rank.energies(CloudSDF(pts), [best, s], targets, table_z=TABLE_Z)
+    assert energy[0] <= energy[1] + 1e-6
+    assert prefer.opposition_start_state({k: v for k, v in targets.items() if k != 5}) is None  # no thumb
+    with pytest.raises(ValueError, match="opposition_start"):
+        MapDecoderConfig(opposition_start="always").validate()
 
 
 def test_the_map_around_a_grasp_gives_each_pad_one_region_near_it(scene):

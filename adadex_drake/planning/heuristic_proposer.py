@@ -54,10 +54,7 @@ class HeuristicGraspProposer:
         self.table_top_z = table_top_z
         self.ik = ik or ContactIK(shadow_hand_spec(), ContactIKConfig(
             pad_tolerance=self.config.pad_tolerance, orientation_tolerance=self.config.orientation_tolerance))
-        names = self.ik.spec.joint_names()
-        self.j_nominal = np.zeros(22)
-        for n, v in OPPOSITION_PRESHAPE.items():
-            self.j_nominal[names.index(n)] = v
+        self.j_nominal = opposition_preshape(self.ik.spec)
 
     def propose(self, points_W: np.ndarray) -> HandState:
         """The grasp across the cloud's narrowest horizontal direction (the first of `hypotheses`)."""
@@ -119,12 +116,9 @@ class HeuristicGraspProposer:
             inner = self._outer_wall_inside(cloud, slab, c, a, z_g, proj, lateral)
             label += ", whole" if inner is None else ", outer wall"
             near = near if inner is None else inner
-        R_WP = RotationMatrix(np.column_stack([x_axis, [0.0, 0.0, 1.0], a]))
-        # Initial palm guess: above the grasp points, thumb-side knuckles over the near side.
-        p0 = np.array([*(0.5 * (far + near))[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * R_WP.matrix()[:, 2]
+        R_WP, initial = top_down_start(a, 0.5 * (far + near), z_g, self.j_nominal)
         targets = {1: far + cfg.finger_spacing * x_axis, 2: far, 3: far - cfg.finger_spacing * x_axis, 5: near}
-        return ContactHypothesis(targets=targets, R_WP=R_WP,
-                                 initial=HandState.from_pose(RigidTransform(R_WP, p0), self.j_nominal), label=label)
+        return ContactHypothesis(targets=targets, R_WP=R_WP, initial=initial, label=label)
 
     def _outer_wall_inside(self, cloud, slab, c, a, z_g, proj, lateral):
         """The innermost cloud point of the outermost wall along +a, None without an opening behind it."""
@@ -154,6 +148,25 @@ class HeuristicGraspProposer:
         except ContactIKError:
             width = np.linalg.norm(h.targets[2] - h.targets[5])
             raise GraspProposalError(f"no thumb-opposition grasp reaches width {width:.3f} m") from None
+
+
+def opposition_preshape(spec) -> np.ndarray:
+    """The 22 joints (rad) of `OPPOSITION_PRESHAPE` for `spec` (unlisted joints 0)."""
+    names = spec.joint_names()
+    j = np.zeros(len(names))
+    for name, value in OPPOSITION_PRESHAPE.items():
+        j[names.index(name)] = value
+    return j
+
+
+def top_down_start(a: np.ndarray, middle: np.ndarray, z_g: float, j: np.ndarray) -> tuple[RotationMatrix, HandState]:
+    """The thumb-opposition template across the horizontal unit direction `a` (W, z up): R_WP with the palm
+    facing down (y_P = +z_W) and the fingers along +a (z_P = a), and the IK's start, the palm above the grasp
+    points (`middle`, m, at height `z_g`) with the thumb-side knuckles over the near side, joints `j`."""
+    x_axis = np.cross([0.0, 0.0, 1.0], a)
+    R_WP = RotationMatrix(np.column_stack([x_axis, [0.0, 0.0, 1.0], a]))
+    p0 = np.array([*np.asarray(middle)[:2], z_g]) + np.array([0, 0, 0.07]) - 0.07 * np.asarray(a)
+    return R_WP, HandState.from_pose(RigidTransform(R_WP, p0), j)
 
 
 @dataclass(frozen=True)

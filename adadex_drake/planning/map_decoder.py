@@ -26,6 +26,7 @@ from adadex_drake.hand.spec import NUM_JOINTS, NUM_PADS
 from adadex_drake.hand.state import HandState
 from adadex_drake.planning.cloud_sdf import CloudSDF
 from adadex_drake.planning.contact_ik import ContactIK, ContactIKConfig, ContactIKError
+from adadex_drake.planning.heuristic_proposer import opposition_preshape, top_down_start
 
 __all__ = ["ContactMapDecoder", "MapDecoderConfig", "map_around_grasp"]
 
@@ -57,6 +58,14 @@ class MapDecoderConfig:
     restart_rotation_std: float = 0.1
     restart_joint_std: float = 0.1
     seed: int = 0
+    #: "prefer" (default): when the map has the thumb and a finger (index, middle or ring), the contacts are
+    #: placed from the heuristic's top-down thumb-opposition template across them (the palm facing down, the
+    #: fingers along the thumb-to-fingers direction, the opposition pre-shape) instead of from the guess,
+    #: whenever that IK is reachable (the guess otherwise); "rank": both decodes, the one of lower synthesis
+    #: energy kept; "off": the guess only. The decoder's oracle: 73% of 98 maps of synthesized grasps and 91%
+    #: of 43 of the heuristic's lift against 68% and 70% from the guess (docs/first_grasp.md). The frame's
+    #: +z must be up (W, or the records' C).
+    opposition_start: str = "prefer"
     ik: ContactIKConfig = field(default_factory=ContactIKConfig)
 
     def validate(self) -> "MapDecoderConfig":
@@ -73,6 +82,9 @@ class MapDecoderConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"MapDecoderConfig.{name} must be finite and >= 0, got {v}")
+        if self.opposition_start not in ("off", "rank", "prefer"):
+            raise ValueError(f"MapDecoderConfig.opposition_start must be off, rank or prefer, got "
+                             f"{self.opposition_start!r}")
         if self.normal_neighbours < 3:
             raise ValueError(f"MapDecoderConfig.normal_neighbours must be >= 3, got {self.normal_neighbours}")
         self.ik.validate()
@@ -89,6 +101,7 @@ class ContactMapDecoder:
     def __init__(self, config: MapDecoderConfig | None = None):
         self.config = (config or MapDecoderConfig()).validate()
         self.ik = ContactIK(config=self.config.ik)
+        self._opposition_j = opposition_preshape(self.ik.spec)
 
     def targets(self, cloud: np.ndarray, labels: np.ndarray) -> dict[int, np.ndarray]:
         """pad id -> its target point (3,): the cloud point nearest its region's centroid."""
@@ -124,14 +137,21 @@ class ContactMapDecoder:
         surface of `cloud` (N, 3), and with `restarts` the decode of lowest energy on it is kept (the cloud is
         needed for either; table_z as in `decode`)."""
         cfg = self.config
-        if cfg.normal_tolerance == 0 and cfg.restarts == 0:
+        opposition = self.opposition_start_state(targets) if cfg.opposition_start != "off" else None
+        if opposition is not None and cfg.opposition_start == "prefer":
+            try:
+                return self._solve(targets, opposition, None)
+            except ContactIKError:
+                opposition = None
+        if cfg.normal_tolerance == 0 and cfg.restarts == 0 and opposition is None:
             return self._solve(targets, guess, None)
         if cloud is None:
-            raise ValueError("ContactMapDecoder.place: normal_tolerance and restarts need the object cloud")
+            raise ValueError("ContactMapDecoder.place: normal_tolerance, restarts and the opposition start need the "
+                             "object cloud")
         sdf = CloudSDF(np.asarray(cloud, dtype=float)[:, :3], normal_neighbours=cfg.normal_neighbours)
         normals = self.surface_normals(sdf, targets) if cfg.normal_tolerance > 0 else None
         decoded, failure = [], None
-        for start in self.restart_states(guess):
+        for start in self.restart_states(guess) + ([opposition] if opposition is not None else []):
             try:
                 decoded.append(self._solve(targets, start, normals))
             except ContactIKError as e:
@@ -142,6 +162,21 @@ class ContactMapDecoder:
             return decoded[0]
         energy, _ = self.energies(sdf, decoded, targets, table_z=table_z)
         return decoded[int(np.argmin(energy))]
+
+    def opposition_start_state(self, targets: dict[int, np.ndarray]) -> HandState | None:
+        """The heuristic's top-down thumb-opposition start across the targets (`top_down_start`): the fingers
+        along the horizontal direction from the thumb's target to the mean of the index / middle / ring
+        targets; None without the thumb, without one of those fingers, or when they are less than 1 cm apart
+        horizontally."""
+        fingers = [targets[k] for k in (1, 2, 3) if k in targets]
+        if 5 not in targets or not fingers:
+            return None
+        far, near = np.mean(fingers, axis=0), np.asarray(targets[5], dtype=float)
+        a = np.array([*(far - near)[:2], 0.0])
+        if np.linalg.norm(a) < 0.01:
+            return None
+        a /= np.linalg.norm(a)
+        return top_down_start(a, 0.5 * (far + near), float(0.5 * (far[2] + near[2])), self._opposition_j)[1]
 
     def restart_states(self, guess: HandState) -> list[HandState]:
         """The guess, then `restarts` draws around it (palm position, rotation and joints; see the config)."""
