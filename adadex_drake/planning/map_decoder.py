@@ -133,23 +133,24 @@ class ContactMapDecoder:
     def place(self, targets: dict[int, np.ndarray], guess: HandState, *, cloud: np.ndarray | None = None,
               table_z: float | None = None) -> HandState:
         """The IK grasp with pad k on `targets[k]`, from and shaped like `guess` (its palm rotation the template;
-        `ContactIKError` if no configuration reaches them). With `normal_tolerance` the pads also face the
-        surface of `cloud` (N, 3), and with `restarts` the decode of lowest energy on it is kept (the cloud is
-        needed for either; table_z as in `decode`)."""
+        `ContactIKError` if no configuration reaches them; with `opposition_start` from the heuristic's
+        template instead). With `normal_tolerance` the pads also face the surface of `cloud` (N, 3), and with
+        `restarts` or `opposition_start: rank` the decode of lowest energy on it is kept (the cloud is needed
+        for these; table_z as in `decode`)."""
         cfg = self.config
+        sdf = None
+        if cfg.normal_tolerance > 0 or cfg.restarts > 0 or cfg.opposition_start == "rank":
+            if cloud is None:
+                raise ValueError("ContactMapDecoder.place: normal_tolerance, restarts and the ranked opposition start "
+                                 "need the object cloud")
+            sdf = CloudSDF(np.asarray(cloud, dtype=float)[:, :3], normal_neighbours=cfg.normal_neighbours)
+        normals = self.surface_normals(sdf, targets) if cfg.normal_tolerance > 0 else None
         opposition = self.opposition_start_state(targets) if cfg.opposition_start != "off" else None
         if opposition is not None and cfg.opposition_start == "prefer":
             try:
-                return self._solve(targets, opposition, None)
+                return self._solve(targets, opposition, normals)
             except ContactIKError:
-                opposition = None
-        if cfg.normal_tolerance == 0 and cfg.restarts == 0 and opposition is None:
-            return self._solve(targets, guess, None)
-        if cloud is None:
-            raise ValueError("ContactMapDecoder.place: normal_tolerance, restarts and the opposition start need the "
-                             "object cloud")
-        sdf = CloudSDF(np.asarray(cloud, dtype=float)[:, :3], normal_neighbours=cfg.normal_neighbours)
-        normals = self.surface_normals(sdf, targets) if cfg.normal_tolerance > 0 else None
+                opposition = None  # the template reaches no configuration: from the guess
         decoded, failure = [], None
         for start in self.restart_states(guess) + ([opposition] if opposition is not None else []):
             try:
