@@ -102,7 +102,8 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     for source, rec in sources:
         cloud_C, labels = rec.object_cloud[:, :3], rec.contact_map
         target_C = HandState.from_vector(rec.target)
-        entry = {"source": source, "pads": [int(k) for k in np.unique(labels) if k > 0], "source_touch": _touch(rec)}
+        entry = {"source": source, "pads": [int(k) for k in np.unique(labels) if k > 0], "source_touch": _touch(rec),
+                 "target_depth": _target_depths(cloud_C, labels)}
         starts = {"perturbed": perturb(target_C, rng, PerturbationConfig())}
         if cold and heuristic_W is not None and source == "synthesis":
             starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
@@ -143,6 +144,14 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     row["synthesized_run"] = len(order)
     row["synthesized_lifted"] = len(successes)
     return row
+
+
+def _target_depths(cloud_C, labels) -> dict:
+    """pad id -> how far below the cloud's top its decoder target lies, as a fraction of the cloud's height."""
+    from adadex_drake.planning.map_decoder import ContactMapDecoder
+    z = np.asarray(cloud_C)[:, 2]
+    top, height = float(z.max()), max(float(np.ptp(z)), 1e-9)
+    return {int(k): (top - float(p[2])) / height for k, p in ContactMapDecoder().targets(cloud_C, labels).items()}
 
 
 def _energy_terms(cloud_C, labels, state_C, table_z_C) -> dict:
