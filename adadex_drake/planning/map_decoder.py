@@ -4,11 +4,13 @@ A contact map M labels each cloud point with a pad id (0 = no contact, 1..5 fing
 6 palm; `hand.spec`). `ContactMapDecoder.targets` turns M into one target per pad: the cloud point nearest
 the centroid of the pad's region (regions of fewer than `min_region_points` points are noise and ignored),
 so the target lies on the observed surface. `ContactMapDecoder.decode` then solves `planning.contact_ik`
-from a guess (its palm rotation the template, its joints the nominal, with `root_position_weight` its palm
-position pulled to), so the map decides *where* the pads touch and the guess *how* the hand is shaped
-around them; optionally the pads face the cloud's surface (`normal_tolerance`) and several starts around the
-guess are decoded and ranked by the synthesis energy (`restarts`; both off by default, docs/first_grasp.md).
-The result is the pre-squeeze grasp state, as the heuristic proposer's.
+from a start (its palm rotation the template, its joints the nominal, with `root_position_weight` its palm
+position pulled to), so the map decides *where* the pads touch and the start *how* the hand is shaped
+around them. The start is the heuristic's top-down thumb-opposition template across the map's thumb and
+finger targets when the map has both (`opposition_start`, default "prefer"), else the caller's guess;
+optionally the pads face the cloud's surface (`normal_tolerance`) and several starts around the guess are
+decoded and ranked by the synthesis energy (`restarts`; both off by default, docs/first_grasp.md). The
+result is the pre-squeeze grasp state, as the heuristic proposer's.
 
 `map_around_grasp` is the map conditioned on a coarse grasp: each pad's region is the points within
 `radius` of that pad in the coarse grasp, weighted by a per-point pad probability (a contact-map model's
@@ -120,7 +122,7 @@ class ContactMapDecoder:
 
     def decode(self, cloud: np.ndarray, labels: np.ndarray, guess: HandState, *,
                table_z: float | None = None) -> HandState:
-        """The grasp with each labelled pad on its target, shaped like `guess` (same frame as `cloud`).
+        """The grasp with each labelled pad on its target, shaped like the start (`place`; same frame as `cloud`).
 
         table_z: the table plane's height in that frame (m), for the restarts' ranking (None: no table term).
         Raises ValueError for a map that labels no pad, `ContactIKError` if no configuration reaches it.
