@@ -64,9 +64,9 @@ class MapDecoderConfig:
     #: placed from the heuristic's top-down thumb-opposition template across them (the palm facing down, the
     #: fingers along the thumb-to-fingers direction, the opposition pre-shape) instead of from the guess,
     #: whenever that IK is reachable (the guess otherwise); "rank": both decodes, the one of lower synthesis
-    #: energy kept; "off": the guess only. The decoder's oracle over five development runs: 78% of 155 maps of
-    #: synthesized grasps and 89% of 66 of the heuristic's lift, against 74% and 76% from the guess and the
-    #: heuristic's 75% on the same scenes (docs/first_grasp.md). The frame's +z must be up (W, or the records' C).
+    #: energy kept; "off": the guess only. The decoder's oracle over seven development runs: 78% of 183 maps of
+    #: synthesized grasps and 88% of 88 of the heuristic's lift, against 74% and 76% from the guess and the
+    #: heuristic's 76% on the same scenes (docs/first_grasp.md). The frame's +z must be up (W, or the records' C).
     opposition_start: str = "prefer"
     ik: ContactIKConfig = field(default_factory=ContactIKConfig)
 
