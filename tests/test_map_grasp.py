@@ -90,8 +90,8 @@ def test_the_root_pull_keeps_the_palm_near_the_guess_with_the_pads_on_the_map(sc
     pts, grasp, pads = scene
     labels = _one_hot_map(pts, pads)
     start = _perturbed(grasp, [0.02, -0.015, 0.01], 0.15)
-    free = ContactMapDecoder(MapDecoderConfig(opposition_start="off"))  # decoded from the guess
-    pulled = ContactMapDecoder(MapDecoderConfig(root_position_weight=1000.0, opposition_start="off"))
+    free = ContactMapDecoder(MapDecoderConfig(opposition_start="guess"))  # decoded from the guess
+    pulled = ContactMapDecoder(MapDecoderConfig(root_position_weight=1000.0, opposition_start="guess"))
     targets = free.targets(pts, labels)
     offsets = {}
     for name, decoder in (("free", free), ("pulled", pulled)):
@@ -142,8 +142,9 @@ def test_the_decoder_keeps_the_restart_of_lowest_energy_and_is_repeatable(scene)
     pts, grasp, pads = scene
     labels = _one_hot_map(pts, pads)
     start = _perturbed(grasp, [0.015, -0.01, 0.01], 0.1)
-    single = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, opposition_start="off"))
-    multi = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, restarts=6, seed=3, opposition_start="off"))
+    single = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, opposition_start="guess"))
+    multi = ContactMapDecoder(MapDecoderConfig(root_position_weight=100.0, restarts=6, seed=3,
+                                               opposition_start="guess"))
     targets = multi.targets(pts, labels)
     one = single.decode(pts, labels, start, table_z=TABLE_Z)
     best = multi.decode(pts, labels, start, table_z=TABLE_Z)
@@ -171,7 +172,7 @@ def test_the_opposition_start_places_a_thumb_and_finger_map_top_down_from_any_gu
     pts, grasp, pads = scene
     labels = _one_hot_map(pts, pads)
     far_guess = _perturbed(grasp, [0.03, 0.03, 0.05], 1.2)  # turned 69 deg about z: outside the 25 deg cone
-    plain = ContactMapDecoder(MapDecoderConfig(opposition_start="off"))
+    plain = ContactMapDecoder(MapDecoderConfig(opposition_start="guess"))
     prefer = ContactMapDecoder()  # the default: "prefer"
     targets = prefer.targets(pts, labels)
     assert 5 in targets and {1, 2} & set(targets)

@@ -64,7 +64,7 @@ class MapDecoderConfig:
     #: placed from the heuristic's top-down thumb-opposition template across them (the palm facing down, the
     #: fingers along the thumb-to-fingers direction, the opposition pre-shape) instead of from the guess,
     #: whenever that IK is reachable (the guess otherwise); "rank": both decodes, the one of lower synthesis
-    #: energy kept; "off": the guess only. The decoder's oracle over seven development runs: 78% of 183 maps of
+    #: energy kept; "guess": the guess only. The decoder's oracle over seven development runs: 78% of 183 maps of
     #: synthesized grasps and 88% of 88 of the heuristic's lift, against 74% and 76% from the guess and the
     #: heuristic's 76% on the same scenes (docs/first_grasp.md). The frame's +z must be up (W, or the records' C).
     opposition_start: str = "prefer"
@@ -84,8 +84,8 @@ class MapDecoderConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"MapDecoderConfig.{name} must be finite and >= 0, got {v}")
-        if self.opposition_start not in ("off", "rank", "prefer"):
-            raise ValueError(f"MapDecoderConfig.opposition_start must be off, rank or prefer, got "
+        if self.opposition_start not in ("prefer", "rank", "guess"):
+            raise ValueError(f"MapDecoderConfig.opposition_start must be prefer, rank or guess, got "
                              f"{self.opposition_start!r}")
         if self.normal_neighbours < 3:
             raise ValueError(f"MapDecoderConfig.normal_neighbours must be >= 3, got {self.normal_neighbours}")
@@ -147,7 +147,7 @@ class ContactMapDecoder:
                                  "need the object cloud")
             sdf = CloudSDF(np.asarray(cloud, dtype=float)[:, :3], normal_neighbours=cfg.normal_neighbours)
         normals = self.surface_normals(sdf, targets) if cfg.normal_tolerance > 0 else None
-        opposition = self.opposition_start_state(targets) if cfg.opposition_start != "off" else None
+        opposition = self.opposition_start_state(targets) if cfg.opposition_start != "guess" else None
         if opposition is not None and cfg.opposition_start == "prefer":
             try:
                 return self._solve(targets, opposition, normals)
