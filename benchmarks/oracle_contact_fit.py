@@ -46,6 +46,7 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     from adadex_drake.data.executor import AttemptExecutor, Unreachable
     from adadex_drake.data.synthesis import GraspSynthesizer
     from adadex_drake.hand.state import HandState
+    from adadex_drake.planning.cloud_sdf import CloudSDF
     from adadex_drake.planning.contact_fit import ContactMapFitter
     from adadex_drake.planning.contact_ik import ContactIKError
     from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
@@ -96,14 +97,17 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     ik_decoders.update({f"_{name}": ContactMapDecoder(config)
                         for name, config in load_ik_variants(ik_variants_yaml).items()})
     table_z_C = scenario.table.top_z - float(obs.p_WC[2])
+    plain = ContactMapDecoder()  # the map's targets and the synthesis energy of each executed grasp
     sources = [("synthesis", rec) for rec in successes[:maps]]
     if row["heuristic"]:  # the heuristic's own map: can the decoder give back a grasp that robust?
         sources.append(("heuristic", heuristic_rec))
     for source, rec in sources:
         cloud_C, labels = rec.object_cloud[:, :3], rec.contact_map
         target_C = HandState.from_vector(rec.target)
+        targets = plain.targets(cloud_C, labels)
         entry = {"source": source, "pads": [int(k) for k in np.unique(labels) if k > 0], "source_touch": _touch(rec),
-                 "target_depth": _target_depths(cloud_C, labels)}
+                 "target_depth": _target_depths(cloud_C, targets)}
+        sdf = None  # the cloud's CloudSDF for the energy terms, built once per map (open3d normals: ~0.1 s)
         starts = {"perturbed": perturb(target_C, rng, PerturbationConfig())}
         if cold and heuristic_W is not None and source == "synthesis":
             starts["cold"] = heuristic_W.expressed_in(X_WC.inverse())
@@ -137,7 +141,9 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
                 entry[f"{name}_terms"] = {k: float(v[0]) for k, v in fit.terms.items()}
                 entry[f"{name}_map_m"] = float(fit.terms["map"][0]) / max(1, int(fit.pads.sum()))
             if fit is None:  # the synthesis energy's terms of the executed grasp, the map's pads in contact
-                entry[f"{name}_terms"] = _energy_terms(cloud_C, labels, best_C, table_z_C)
+                sdf = sdf or CloudSDF(np.asarray(cloud_C, dtype=float))
+                energy, terms = plain.energies(sdf, [best_C], targets, table_z=table_z_C)
+                entry[f"{name}_terms"] = {"energy": float(energy[0]), **{k: float(v[0]) for k, v in terms.items()}}
             entry[f"{name}_start_pos_err_m"] = float(np.linalg.norm(start_C.p - target_C.p))
             entry[f"{name}_fit_pos_err_m"] = float(np.linalg.norm(best_C.p - target_C.p))
         row["maps"].append(entry)
@@ -146,23 +152,11 @@ def run_scene(object_name: str, placement: int, seed: int, synth_pool: int, synt
     return row
 
 
-def _target_depths(cloud_C, labels) -> dict:
+def _target_depths(cloud_C, targets: dict) -> dict:
     """pad id -> how far below the cloud's top its decoder target lies, as a fraction of the cloud's height."""
-    from adadex_drake.planning.map_decoder import ContactMapDecoder
     z = np.asarray(cloud_C)[:, 2]
     top, height = float(z.max()), max(float(np.ptp(z)), 1e-9)
-    return {int(k): (top - float(p[2])) / height for k, p in ContactMapDecoder().targets(cloud_C, labels).items()}
-
-
-def _energy_terms(cloud_C, labels, state_C, table_z_C) -> dict:
-    """name -> value of the synthesis energy's terms (and "energy") of one grasp on the cloud's CloudSDF."""
-    from adadex_drake.planning.cloud_sdf import CloudSDF
-    from adadex_drake.planning.map_decoder import ContactMapDecoder
-    decoder = ContactMapDecoder()
-    targets = decoder.targets(cloud_C, labels)
-    energy, terms = decoder.energies(CloudSDF(np.asarray(cloud_C, dtype=float)[:, :3]), [state_C], targets,
-                                     table_z=table_z_C)
-    return {"energy": float(energy[0]), **{k: float(v[0]) for k, v in terms.items()}}
+    return {int(k): (top - float(p[2])) / height for k, p in targets.items()}
 
 
 def load_ik_variants(text: str) -> dict:
@@ -174,10 +168,15 @@ def load_ik_variants(text: str) -> dict:
     from adadex_drake.planning.map_decoder import MapDecoderConfig
     if not text.strip():
         return {}
-    entries = yaml.safe_load(text)
+    try:
+        entries = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ValueError(f"--ik-variants is not YAML: {e}") from None
     if not isinstance(entries, dict) or not all(isinstance(v, dict) for v in entries.values()):
         raise ValueError(f"--ik-variants must map names to MapDecoderConfig fields, got {text!r}")
-    return {str(name): yaml_load_typed(schema=MapDecoderConfig, data=yaml.safe_dump(fields),
+    if not all(isinstance(name, str) for name in entries):  # YAML reads a bare off / on / no / yes as a bool
+        raise ValueError(f"--ik-variants: the names must be strings, got {list(entries)} (quote off, on, yes, no)")
+    return {name: yaml_load_typed(schema=MapDecoderConfig, data=yaml.safe_dump(fields),
                                        defaults=MapDecoderConfig()).validate() for name, fields in entries.items()}
 
 

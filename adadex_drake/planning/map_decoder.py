@@ -124,7 +124,8 @@ class ContactMapDecoder:
                table_z: float | None = None) -> HandState:
         """The grasp with each labelled pad on its target, shaped like the start (`place`; same frame as `cloud`).
 
-        table_z: the table plane's height in that frame (m), for the restarts' ranking (None: no table term).
+        table_z: the table plane's height in that frame (m), for the energy ranking of `restarts` and of
+        `opposition_start: rank` (None: no table term).
         Raises ValueError for a map that labels no pad, `ContactIKError` if no configuration reaches it.
         """
         targets = self.targets(cloud, labels)
