@@ -8,9 +8,11 @@ For every scene (object, placement), the data engine's executor observes the obj
 - the pose generator's grasp (the deployed no-adaptation first grasp), and the same grasp decoded through
   the contact map around it (`planning.map_decoder`: `map_around_grasp` + `ContactMapDecoder`).
 
-Each row keeps, per candidate, the outcome, the IK targets and the contact-map model's per-pad probability
-at each target, so rankings can be compared offline: the heuristic's pick (the first), the best of all
-(an upper bound), and the candidate the map scores highest. JSON lines, resumable; the evaluation's
+Each row keeps, per candidate, the outcome, the IK targets, the contact-map model's per-pad probability
+at each target and the DexDiffuser vision evaluator's P(lift) of the grasp before contact
+(`models.diffuser.BPSGraspEvaluator`, shipped `diffuser_evaluator`, trained on the data engine's attempts),
+so rankings can be compared offline: the heuristic's pick (the first), the best of all (an upper bound),
+and the candidate the map or the evaluator scores highest. JSON lines, resumable; the evaluation's
 sequencer (not the collection timings), point contact.
 
     python benchmarks/candidate_oracle.py --split all --placements 1 --seed 11 --out results/cand_s11.jsonl
@@ -44,6 +46,7 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
     from adadex_drake.planning.map_decoder import ContactMapDecoder, map_around_grasp
     from adadex_drake.systems.contact_map_generator import ContactMapGenerator
     from adadex_drake.systems.grasp_pose_generator import GraspPoseGeneratorSystem
+    from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, state_to_C
 
     torch.set_num_threads(1)
     s_seed = shard_seed(seed, object_name, placement)
@@ -58,6 +61,10 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
            "map_contact_fraction": float(np.mean(labels > 0)), "errors": []}
     from scipy.spatial import cKDTree
     tree = cKDTree(xyz)
+    evaluator = _vision_evaluator(weights)
+    p_WC = cloud_frame(xyz)
+    with torch.no_grad():
+        cloud_code = evaluator.encode_cloud(torch.from_numpy(cloud_to_C(xyz, p_WC).astype(np.float32))[None])
     kin = PadKinematics()
 
     def execute(name: str, grasp_W: HandState, targets: dict | None):
@@ -67,6 +74,9 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
         d, idx = tree.query(pads)
         entry["pad_surface_m"] = d.tolist()
         entry["pad_probs"] = probs[idx].tolist()  # (6, 7): the map model's softmax at each pad's nearest point
+        s_C = torch.from_numpy(state_to_C(grasp_W, p_WC).to_vector().astype(np.float32))[None]
+        with torch.no_grad():
+            entry["evaluator_p"] = float(torch.sigmoid(evaluator(cloud_code, s_C))[0])
         if targets:
             entry["targets"] = {int(k): np.asarray(v).tolist() for k, v in targets.items()}
         try:
@@ -99,6 +109,19 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
     except (ValueError, ContactIKError) as e:
         row["errors"].append(f"pose generator: {e}")
     return row
+
+
+def _vision_evaluator(weights: str | None):
+    """The shipped (or `weights`) DexDiffuser vision evaluator."""
+    from pathlib import Path
+
+    from adadex_drake.data.schema import NUM_OBJECT_POINTS
+    from adadex_drake.models.checkpoints import load_checkpoint
+    from adadex_drake.models.pretrained import KINDS, _checkpoint, shipped_weights_dir
+    folder = Path(weights) if weights else shipped_weights_dir()
+    model = load_checkpoint(_checkpoint(folder, "diffuser_evaluator"), expected_kind=KINDS["diffuser_evaluator"],
+                            num_points=NUM_OBJECT_POINTS)
+    return model.eval()
 
 
 def _task(args):
