@@ -9,6 +9,9 @@
 ``diffuser``, ``diffuser_evaluator`` and ``diffuser_evaluator_vt`` train the DexDiffuser baselines' models
 (`adadex_drake.training.diffuser_tasks`; not part of ``all``).
 
+``grasp_cmap`` trains the grasp-conditioned contact map (the map a given grasp leaves, on every attempt;
+`adadex_drake.models.contact_map`; not part of ``all``).
+
 ``all`` trains cmap, pose, classifier and adapter in that order (the adapter's classifier term uses the
 classifier just trained); with ``--ablation`` only the models that ablation changes.
 
@@ -17,6 +20,7 @@ Defaults (Adam; batch size and learning rate from the paper's supplementary, epo
 
     model       batch  lr     epochs   data
     cmap        32     1e-3   30       successful attempts: P_obj -> contact map
+    grasp_cmap  32     1e-3   10       every attempt: (P_obj, commanded grasp) -> its contact map
     pose        32     1e-3   30       successful attempts: (P_obj, contact map) -> commanded grasp
     classifier  128    3e-4   20       every attempt: (P_vt, hand cloud, s) -> success
     adapter     256    1e-4   40       adaptation pairs: (P_vt^f, s^f) -> correction (+ lambda classifier term)
@@ -39,7 +43,7 @@ import shlex
 import sys
 
 from adadex_drake.errors import AdadexError, exit_with
-from adadex_drake.training.ablations import ABLATIONS, MODELS, applies_to, get_ablation
+from adadex_drake.training.ablations import ABLATIONS, EXTRA_MODELS, MODELS, applies_to, get_ablation
 from adadex_drake.training.diffuser_tasks import DIFFUSER_MODELS, DiffuserTrainConfig
 from adadex_drake.training.errors import TrainingError
 
@@ -47,7 +51,7 @@ from adadex_drake.training.errors import TrainingError
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m adadex_drake.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("model", choices=[*MODELS, "all", *DIFFUSER_MODELS])
+    p.add_argument("model", choices=[*MODELS, "all", *EXTRA_MODELS, *DIFFUSER_MODELS])
     p.add_argument("--data", required=True, help="attempt store (python -m adadex_drake.collect --out ...)")
     p.add_argument("--out", required=True, help="run directory, e.g. runs/NAME")
     p.add_argument("--epochs", type=int, help="epochs (default per model, see above)")

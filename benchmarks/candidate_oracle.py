@@ -12,7 +12,9 @@ Each row keeps, per candidate, the outcome, the IK targets, the contact-map mode
 at each target and the DexDiffuser vision evaluator's P(lift) of the grasp before contact
 (`models.diffuser.BPSGraspEvaluator`, shipped `diffuser_evaluator`, trained on the data engine's attempts),
 so rankings can be compared offline: the heuristic's pick (the first), the best of all (an upper bound),
-and the candidate the map or the evaluator scores highest. JSON lines, resumable; the evaluation's
+and the candidate the map or the evaluator scores highest. With `--grasp-cmap CHECKPOINT` (a model of
+`python -m adadex_drake.train grasp_cmap`) each candidate also keeps the points that model predicts each pad
+will touch at that grasp (`predicted_pad_points`, pads 1..6). JSON lines, resumable; the evaluation's
 sequencer (not the collection timings), point contact.
 
     python benchmarks/candidate_oracle.py --split all --placements 1 --seed 11 --out results/cand_s11.jsonl
@@ -32,7 +34,8 @@ YAWS_DEG = (0.0, 45.0, 90.0, 135.0)
 EXTRA_HEIGHTS = (0.25, 0.6)
 
 
-def run_scene(object_name: str, placement: int, seed: int, weights: str | None) -> dict:
+def run_scene(object_name: str, placement: int, seed: int, weights: str | None,
+              grasp_cmap: str | None = None) -> dict:
     import torch
 
     from adadex_drake.config.scenario import load_scenario
@@ -63,8 +66,11 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
     tree = cKDTree(xyz)
     evaluator = _vision_evaluator(weights)
     p_WC = cloud_frame(xyz)
+    xyz_C = torch.from_numpy(cloud_to_C(xyz, p_WC).astype(np.float32))[None]
     with torch.no_grad():
-        cloud_code = evaluator.encode_cloud(torch.from_numpy(cloud_to_C(xyz, p_WC).astype(np.float32))[None])
+        cloud_code = evaluator.encode_cloud(xyz_C)
+    map_model = _grasp_cmap(grasp_cmap) if grasp_cmap else None
+    p_obj = torch.cat([xyz_C, torch.as_tensor(rgb, dtype=torch.float32)[None]], dim=-1)
     kin = PadKinematics()
 
     def execute(name: str, grasp_W: HandState, targets: dict | None):
@@ -77,6 +83,9 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None) 
         s_C = torch.from_numpy(state_to_C(grasp_W, p_WC).to_vector().astype(np.float32))[None]
         with torch.no_grad():
             entry["evaluator_p"] = float(torch.sigmoid(evaluator(cloud_code, s_C))[0])
+        if map_model is not None:
+            labels_pred = map_model.predict(p_obj, s_C)[0][0].numpy()
+            entry["predicted_pad_points"] = [int((labels_pred == k).sum()) for k in range(1, 7)]
         if targets:
             entry["targets"] = {int(k): np.asarray(v).tolist() for k, v in targets.items()}
         try:
@@ -124,6 +133,16 @@ def _vision_evaluator(weights: str | None):
     return model.eval()
 
 
+def _grasp_cmap(path: str):
+    """The grasp-conditioned contact map at `path` (checkpoint prefix or file)."""
+    from adadex_drake.data.schema import NUM_OBJECT_POINTS
+    from adadex_drake.models.checkpoints import load_checkpoint
+    model = load_checkpoint(path, expected_kind="contact_map", num_points=NUM_OBJECT_POINTS).eval()
+    if not getattr(model, "condition_on_grasp", False):
+        raise SystemExit(f"{path}: not a grasp-conditioned contact map (`train grasp_cmap`)")
+    return model
+
+
 def _task(args):
     return run_scene(*args)
 
@@ -135,6 +154,7 @@ def main(argv=None) -> int:
     p.add_argument("--placements", type=int, default=1, help="scenes per object")
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--weights", default=None, help="trained models folder (default: the shipped weights)")
+    p.add_argument("--grasp-cmap", help="grasp-conditioned contact map checkpoint: record its predicted touch")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, required=True, help="JSON lines, one per scene (resumed)")
     args = p.parse_args(argv)
@@ -142,7 +162,8 @@ def main(argv=None) -> int:
     split = None if args.split == "all" else args.split
     objects = args.objects.split(",") if args.objects else [e.name for e in list_objects(split)]
     done = done_scenes(args.out)
-    tasks = [(o, k, args.seed, args.weights) for k in range(args.placements) for o in objects if (o, k) not in done]
+    tasks = [(o, k, args.seed, args.weights, args.grasp_cmap) for k in range(args.placements) for o in objects
+             if (o, k) not in done]
     print(f"{len(tasks)} scene(s) to run, {len(done)} done -> {args.out}", file=sys.stderr)
     run_scenes(_task, tasks, args.out, workers=args.workers, describe=lambda row: (
         f"{row['object']} #{row['placement']}: "

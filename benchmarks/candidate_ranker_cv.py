@@ -14,12 +14,18 @@ thumb's and the fingers' surface normals (local PCA of the cloud, pointing outwa
 the torque arm of the cloud's centroid about the grasp line (cm), the grasp centre's height above the
 centroid (cm), the grasp line's tilt, the contacts' local flatness.
 
+`--evaluator` adds the DexDiffuser vision evaluator's logit of P(lift) before contact (recorded by
+`candidate_oracle.py` as `evaluator_p`) as a feature.
+
 `--touch` prints, per file, what a touch-then-choose policy would lift: try the hypotheses in their order
 (up to K), close on each, and lift the first whose pre-lift touch has the thumb and at least `n` pads in
 contact (else the K-th: where the hand is). No learning, no fit: the recorded touch of each candidate.
+With `--predicted-touch` the same policy runs on the touch the grasp-conditioned contact map *predicts*
+before contact (`candidate_oracle.py --grasp-cmap`: a pad touches where it labels >= 3 points), so the
+chosen hypothesis is the first grasp itself; and how often the predicted pads agree with the recorded ones.
 
     python benchmarks/candidate_ranker_cv.py results/cand_s11.jsonl results/cand_se_s12.jsonl \
-        [--geometry] [--touch] [--seed 0]
+        [--geometry] [--evaluator] [--touch] [--predicted-touch] [--seed 0]
 """
 
 import argparse
@@ -46,6 +52,17 @@ def whole_object_hypotheses(row: dict, needs: str) -> list[dict] | None:
     if len(cands) < HYPOTHESES or any(needs not in c for c in cands):
         return None
     return cands
+
+
+def evaluator_logit(cands: list[dict]) -> np.ndarray:
+    """(H, 1): the vision evaluator's logit of P(lift) of each hypothesis."""
+    p = np.clip([c["evaluator_p"] for c in cands], 1e-4, 1 - 1e-4)
+    return np.log(p / (1 - p))[:, None].astype(np.float32)
+
+
+def predicted_pads(c: dict, min_points: int = 3) -> list[int]:
+    """The pads (1..6) the grasp-conditioned map predicts in contact at candidate c."""
+    return [k + 1 for k, n in enumerate(c["predicted_pad_points"]) if n >= min_points]
 
 
 def scene_features(row: dict) -> tuple[np.ndarray, np.ndarray] | None:
@@ -97,18 +114,36 @@ def geometry_features(cloud: np.ndarray, targets: dict, k: int = 16) -> np.ndarr
                      (mid[2] - centre[2]) * 100.0, abs(u[2]), 10.0 * np.mean(flatness)], dtype=np.float32)
 
 
-def touch_then_choose(rows: list[dict], tries: int, min_pads: int) -> list[bool]:
+def touch_then_choose(rows: list[dict], tries: int, min_pads: int, predicted: bool = False) -> list[bool]:
     """Per scene with all whole-object hypotheses executed: the outcome of the first of the first `tries`
-    hypotheses whose touch has the thumb (pad 5) and >= `min_pads` pads in contact, else of the last tried."""
+    hypotheses whose touch has the thumb (pad 5) and >= `min_pads` pads in contact, else of the last tried
+    (`predicted`: the touch predicted before contact, else of the first)."""
     out = []
     for row in rows:
-        cands = whole_object_hypotheses(row, "touch_pads")
-        if cands is None:
+        cands = whole_object_hypotheses(row, "predicted_pad_points" if predicted else "touch_pads")
+        if cands is None or any("touch_pads" not in c for c in cands):
             continue
         tried = cands[:tries]
-        good = [c for c in tried if 5 in c["touch_pads"] and len(c["touch_pads"]) >= min_pads]
-        out.append(bool((good[0] if good else tried[-1])["success"]))
+        touch = (lambda c: predicted_pads(c)) if predicted else (lambda c: c["touch_pads"])
+        good = [c for c in tried if 5 in touch(c) and len(touch(c)) >= min_pads]
+        fallback = tried[0] if predicted else tried[-1]
+        out.append(bool((good[0] if good else fallback)["success"]))
     return out
+
+
+def touch_agreement(rows: list[dict]) -> tuple[float, float, int]:
+    """(share of pads whose predicted contact matches the recorded one, share of candidates whose predicted
+    pad set is exactly the recorded one, candidates) over executed candidates with a prediction."""
+    pads, exact, n = [], [], 0
+    for row in rows:
+        for c in row["candidates"]:
+            if "predicted_pad_points" not in c or "touch_pads" not in c:
+                continue
+            pred, real = set(predicted_pads(c)), set(c["touch_pads"])
+            pads.extend((k in pred) == (k in real) for k in range(1, 7))
+            exact.append(pred == real)
+            n += 1
+    return float(np.mean(pads)) if pads else float("nan"), float(np.mean(exact)) if exact else float("nan"), n
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2):
@@ -133,7 +168,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("files", nargs="+", help="candidate_oracle.py outputs (JSON lines)")
     p.add_argument("--geometry", action="store_true", help="add analytic features (re-observes every scene)")
+    p.add_argument("--evaluator", action="store_true", help="add the vision evaluator's logit as a feature")
     p.add_argument("--touch", action="store_true", help="also the touch-then-choose policy, per file")
+    p.add_argument("--predicted-touch", action="store_true",
+                   help="also that policy on the grasp-conditioned map's predicted touch, per file")
     p.add_argument("--seed", type=int, default=0, help="seeds the assignment of objects to folds")
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # deterministic reductions in the fits
@@ -148,6 +186,11 @@ def main(argv=None) -> int:
                 cloud = observed_cloud(row)
                 x = np.concatenate([x, [geometry_features(cloud, c["targets"])
                                         for c in whole_object_hypotheses(row, "targets")]], axis=1)
+            if args.evaluator:  # the last column
+                cands = whole_object_hypotheses(row, "evaluator_p")
+                if cands is None:
+                    continue
+                x = np.concatenate([x, evaluator_logit(cands)], axis=1)
             scenes.append((row["object"], x, y))
     if not scenes:
         p.error("no scene with all whole-object hypotheses executed")
@@ -157,7 +200,11 @@ def main(argv=None) -> int:
     print(f"{len(scenes)} scenes of {len(objects)} objects, {HYPOTHESES} hypotheses each, "
           f"{np.mean([s[2].mean() for s in scenes]):.1%} of them lift")
     print(f"{'features':<16} {'first hypothesis':>17} {'learned pick':>13} {'best (oracle)':>14}")
-    for name, cols in {**FEATURES, **(GEOMETRY_FEATURES if args.geometry else {})}.items():
+    sets = {**FEATURES, **(GEOMETRY_FEATURES if args.geometry else {})}
+    if args.evaluator:
+        ev = BASE + (GEOMETRY if args.geometry else 0)
+        sets = {**sets, "evaluator": [ev], "evaluator + rank": [*range(12, BASE), ev]}
+    for name, cols in sets.items():
         first, pick, best = [], [], []
         for k in range(5):
             train = [s for s in scenes if fold[s[0]] != k]
@@ -177,6 +224,21 @@ def main(argv=None) -> int:
             cells = [f"K {k}, n {n}: {np.mean(touch_then_choose(rows, k, n)):.0%}"
                      for k in (1, 2, 3, 8) for n in (3, 4)]
             print(f"  {f} ({len(touch_then_choose(rows, 1, 3))} scenes): " + "; ".join(cells))
+    if args.predicted_touch:
+        print("predict-then-choose (lifts; the first of K hypotheses whose PREDICTED touch has the thumb and >= n "
+              "pads, else the first):")
+        for f in args.files:
+            rows = scene_rows(f)
+            done = touch_then_choose(rows, 1, 3, predicted=True)
+            if not done:
+                print(f"  {f}: no candidate with a predicted touch (run candidate_oracle.py --grasp-cmap)")
+                continue
+            cells = [f"K {k}, n {n}: {np.mean(touch_then_choose(rows, k, n, predicted=True)):.0%}"
+                     for k in (1, 2, 3, 8) for n in (2, 3, 4)]
+            agree, exact, n = touch_agreement(rows)
+            print(f"  {f} ({len(done)} scenes): " + "; ".join(cells)
+                  + f"\n    predicted vs recorded touch, {n} candidates: {agree:.0%} of the pads agree, "
+                  f"{exact:.0%} of the pad sets are exact")
     return 0
 
 

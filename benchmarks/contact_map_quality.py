@@ -13,13 +13,17 @@ per point, 0 = none, and its commanded grasp s*), every map below is compared wi
 - `geometry | first hypothesis`: regions with no model: each point within the tactile mapping radius
   (1.2 cm, the radius the measured maps are drawn with) of a pad goes to the nearest such pad, the map the
   grasp would leave if every pad touched at its frame origin: what the model adds to the geometry;
-- `model | measured grasp` and `geometry | measured grasp`: the conditioned map around s* itself.
+- `model | measured grasp` and `geometry | measured grasp`: the conditioned map around s* itself;
+- with `--grasp-cmap RUN` (a model of `python -m adadex_drake.train grasp_cmap`, which sees the grasp:
+  the pads' offsets from every point), `learned | first hypothesis` and `learned | measured grasp`: the
+  arg-max of that model's map for the grasp, the only map here that is learned *given* the grasp.
 
 Figures (means over attempts): contact fraction (M*'s is the reference), contact IoU (points in contact in
 both / in either), the share of M*'s pads (regions of >= 3 points) the map has a region for, and the
 median distance (cm) between a pad's region centroid in the map and in M*, over the pads both have.
 
     python benchmarks/contact_map_quality.py data/diag_uc.zarr [--objects a,b] [--max-attempts 200] [--seed 0]
+        [--grasp-cmap runs/NAME/grasp_cmap/best]
 
 Use a store of objects the contact-map model never trained on (another split, or `collect --objects` on
 your own meshes) for generalisation figures; docs/first_grasp.md quotes them.
@@ -65,6 +69,28 @@ def compare(labels: np.ndarray, measured: np.ndarray, xyz: np.ndarray) -> dict[s
             "errors": [float(np.linalg.norm(got[k] - want[k])) for k in shared]}
 
 
+def _grasp_cmap(path: str):
+    """The grasp-conditioned contact-map model at `path` (a checkpoint prefix, file or run folder)."""
+    from pathlib import Path
+
+    from adadex_drake.data.schema import NUM_OBJECT_POINTS
+    from adadex_drake.models.checkpoints import load_checkpoint
+    model = load_checkpoint(Path(path), expected_kind="contact_map", num_points=NUM_OBJECT_POINTS).eval()
+    if not getattr(model, "condition_on_grasp", False):
+        raise SystemExit(f"{path}: not a grasp-conditioned contact map (train one with `train grasp_cmap`)")
+    return model
+
+
+def learned_map(model, cloud: np.ndarray, grasp) -> np.ndarray:
+    """(N,) arg-max pad ids of the grasp-conditioned model for a cloud (N, 6: xyz rgb, frame C) and a grasp
+    (`HandState` in C)."""
+    import torch
+
+    p_obj = torch.as_tensor(cloud, dtype=torch.float32)[None]
+    s = torch.as_tensor(grasp.to_vector(), dtype=torch.float32)[None]
+    return model.predict(p_obj, s)[0][0].numpy().astype(np.int64)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("store", help="attempt store (python -m adadex_drake.collect --out ...)")
@@ -72,6 +98,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-attempts", type=int, default=200, help="successful attempts sampled (seeded)")
     p.add_argument("--hypotheses", type=int, default=8, help="draws K: the first K contact hypotheses")
     p.add_argument("--weights", default=None, help="trained models folder (default: the shipped weights)")
+    p.add_argument("--grasp-cmap", help="a grasp-conditioned contact map checkpoint (`train grasp_cmap`): adds "
+                                        "its rows")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
@@ -102,12 +130,15 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     chosen = np.sort(rng.choice(chosen, size=min(args.max_attempts, len(chosen)), replace=False))
     generator = ContactMapGenerator(load_models(args.weights, names=("cmap",)).contact_map)
+    learned = _grasp_cmap(args.grasp_cmap) if args.grasp_cmap else None
     scenario = load_scenario()
     top_z_W, mapping_radius = scenario.table.top_z, scenario.tactile.mapping_radius
     p_WC = {}  # shard -> record frame origin in W
     names = ["no contact", "unconditional model", "model | first hypothesis",
              f"model | best of {args.hypotheses} hypotheses", "geometry | first hypothesis",
              "model | measured grasp", "geometry | measured grasp"]
+    if learned is not None:
+        names += ["learned | first hypothesis", "learned | measured grasp"]
     results = {n: [] for n in names}
     measured_fraction, skipped = [], 0
     for i in chosen:
@@ -145,6 +176,9 @@ def main(argv=None) -> int:
         results["model | measured grasp"].append(compare(proposer.conditioned_map(xyz, probs, s_star), measured, xyz))
         results["geometry | measured grasp"].append(
             compare(geometry_map(xyz, proposer.pad_positions(s_star), radius), measured, xyz))
+        if learned is not None:
+            for name, g in (("learned | first hypothesis", grasps[0]), ("learned | measured grasp", s_star)):
+                results[name].append(compare(learned_map(learned, cloud, g), measured, xyz))
     n = len(measured_fraction)
     print(f"{args.store}: {n} successful attempts of {len(set(objects[chosen]))} objects"
           + (f" ({skipped} skipped: no hypothesis could be built)" if skipped else "")

@@ -582,3 +582,74 @@ def test_render_tactile_views():
     assert z_depth[v, u] == pytest.approx(rel[0, 2] / 0.3 + 0.5)
     assert z_occ.sum() == 2  # points 0 and 1 share a pixel
     assert render_tactile_views(p[None].repeat(2, 0), size=16).shape == (2, 12, 16, 16)
+
+
+# ---- the grasp-conditioned contact map -------------------------------------------------------------------
+def _grasp_cmap():
+    return TINY["contact_map"](condition_on_grasp=True)
+
+
+def test_grasp_conditioned_map_reads_the_grasp_and_refuses_to_run_without_it(tmp_path):
+    """The map moves with the grasp (the pads' offsets are inputs), the unconditional model refuses a grasp,
+    bad grasps get clear errors, and the checkpoint restores the conditioning."""
+    torch.manual_seed(0)
+    batch = _batch()
+    model = _grasp_cmap().eval()
+    g = torch.Generator().manual_seed(1)
+    s1, s2 = _random_states(B, g), _random_states(B, g)
+    with torch.no_grad():
+        a, b = model(batch["p_obj"], s1), model(batch["p_obj"], s2)
+    assert a.shape == (B, N, 7) and not torch.allclose(a, b)
+    feats = model.grasp_features(batch["p_obj"][..., :3], s1)
+    assert feats.shape == (B, N, 24)
+    pads, _ = model.kinematics.pad_poses(s1)
+    # The distance channels are each point's distance to each pad over coord_scale (0.1 m).
+    torch.testing.assert_close(feats[..., 18:] * 0.1, torch.cdist(batch["p_obj"][..., :3], pads), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="conditioned on a grasp"):
+        model(batch["p_obj"])
+    with pytest.raises(ValueError, match=r"\(B, 29\)"):
+        model(batch["p_obj"], s1[:, :7])
+    with pytest.raises(ValueError, match="non-finite"):
+        model(batch["p_obj"], torch.full_like(s1, float("nan")))
+    with pytest.raises(ValueError, match="not conditioned"):
+        TINY["contact_map"]()(batch["p_obj"], s1)
+    with pytest.raises(ValueError, match="pads of"):
+        TINY["contact_map"](condition_on_grasp=True, hand_id="another_hand")
+    save_checkpoint(model, tmp_path, {}, {})
+    loaded = load_checkpoint(tmp_path, expected_kind="contact_map", num_points=N)
+    assert loaded.condition_on_grasp and "grasp" in read_checkpoint_meta(tmp_path / "contact_map.json")["feature_layout"]
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(batch["p_obj"], s1), a, rtol=0, atol=0)
+
+
+def test_grasp_conditioned_map_learns_the_touch_of_the_grasp():
+    """Two grasps on one cloud leave two maps (here the geometric reference: each point's nearest pad within
+    1.2 cm); with the same points and colours the grasp is the only thing that tells them apart, and the
+    conditioned model fits both."""
+    from adadex_drake.training.tasks import geometry_labels
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(2)
+    model = _grasp_cmap()
+    s = _random_states(2, g)
+    pads, _ = model.kinematics.pad_poses(s)
+    # Clouds around the pads of the two grasps (the same points for both), so each map has contacts.
+    base = torch.cat([pads.reshape(-1, 3), pads.reshape(-1, 3)[:1].expand(N - 12, 3)], 0)
+    xyz = (base + torch.randn(N, 3, generator=g) * 0.01)[None].expand(2, N, 3).contiguous()
+    labels = geometry_labels(model, xyz, s)
+    assert (labels[0] != labels[1]).any() and (labels > 0).any()
+    p_obj = torch.cat([xyz, torch.full((2, N, 3), 0.5)], -1)
+    model.set_class_weights_from_counts(torch.bincount(labels.reshape(-1), minlength=7).numpy(), power=0.0)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    batch = {"p_obj": p_obj, "contact_map": labels, "target": s}
+    first = float(model.loss(batch)[0].detach())
+    for _ in range(150):
+        opt.zero_grad()
+        loss, _ = model.loss(batch)
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        pred = model.predict(p_obj, s)[0]
+    assert float(loss.detach()) < 0.3 * first
+    assert (pred == labels).float().mean() > 0.9

@@ -289,3 +289,27 @@ def test_pose_cmap_source_scores_the_pose_generator_as_its_validation_does(run_a
     assert "measured" in capsys.readouterr().out
     assert pose_cmap_source.main(["--data", str(tmp_path / "missing.zarr"), "--weights", str(run_all)]) == 2
     assert pose_cmap_source.main(["--data", str(store), "--weights", str(tmp_path)]) == 2  # no checkpoints there
+
+
+def test_grasp_cmap_trains_on_every_attempt_against_the_geometric_reference(store, tmp_path):
+    """`train grasp_cmap`: every attempt is a sample (successes and failures), the summary has the
+    geometric reference, the checkpoint is conditioned on the grasp; `all` does not train it."""
+    from adadex_drake.training.tasks import geometry_labels
+
+    out = tmp_path / "r"
+    assert main(["grasp_cmap", "--data", str(store), "--out", str(out), *FAST]) == 0
+    summary = json.loads((out / "grasp_cmap" / "summary.json").read_text())
+    n_objects_val = len(summary["data"]["validation_objects"])
+    assert summary["data"]["train_samples"] + summary["data"]["val_samples"] == len(OBJECTS) * ATTEMPTS
+    assert summary["data"]["val_samples"] == n_objects_val * ATTEMPTS  # failures included
+    for key in ("baseline_geometry_miou", "baseline_geometry_contact_iou", "baseline_prior_loss"):
+        assert key in summary["baselines"]
+    model = load_checkpoint(out / "grasp_cmap" / "best", expected_kind="contact_map")
+    assert model.condition_on_grasp
+    torch.testing.assert_close(model.stat_class_weights, torch.ones(7))  # plain cross-entropy
+    # The geometric reference on a hand-made case: a point on each pad gets that pad, a far one none.
+    s = torch.as_tensor(_rows(1, np.random.default_rng(1))["target"], dtype=torch.float32)
+    pads, _ = model.kinematics.pad_poses(s)
+    xyz = torch.cat([pads[0], pads[0].mean(0, keepdim=True) + torch.tensor([[0.0, 0.0, 1.0]])])[None]
+    assert geometry_labels(model, xyz, s).tolist() == [[1, 2, 3, 4, 5, 6, 0]]
+    assert "grasp_cmap" not in MODELS  # `train all` trains the four models only

@@ -4,6 +4,14 @@ Input ``p_obj`` (B, N, 6): x y z (object frame O, m), r g b in [0, 1]. Output lo
 pad ids 0 none, 1 FF, 2 MF, 3 RF, 4 LF, 5 TH, 6 palm (2 classes, none / contact, with ``contact_ids=False``).
 Network: PointNet++ segmenter (SA levels + feature propagation) and a per-point MLP head.
 
+With ``condition_on_grasp=True`` (issue 17's "a map conditioned on a coarse grasp proposal, so it is
+unimodal") the model also takes a grasp ``grasp`` (B, 29) in frame O (the commanded pre-squeeze state
+[p, q wxyz, j]) and predicts the map *that grasp* leaves: every point gets, beside its colour, its offset to
+each of the six pads at the grasp and the distance to it (`TorchHandKinematics.pad_poses`, divided by
+``coord_scale``; 24 more input channels). It is trained on every attempt of a store (a failed grasp leaves
+a map too) and is compared with the geometric reference, the pads' own neighbourhoods at the grasp, by
+`benchmarks/contact_map_quality.py`.
+
 Loss: class-weighted cross-entropy (paper Eq. 4) against the contact map of a *successful* grasp
 (``batch["contact_map"]``, (B, N) int64; samples with ``batch["success"] == 0`` are left out when the key is
 present). Contact points are rare (a few % of the cloud), so classes are weighted:
@@ -35,7 +43,10 @@ from adadex_drake.models.common import (
 )
 from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, PointNet2Segmenter
 
-__all__ = ["ContactMapModel", "inverse_sqrt_class_weights"]
+__all__ = ["GRASP_FEATURES", "ContactMapModel", "inverse_sqrt_class_weights"]
+
+#: per-point input channels of the grasp-conditioned model: offset (3) and distance (1) to each of 6 pads.
+GRASP_FEATURES = 6 * 4
 
 
 def inverse_sqrt_class_weights(counts: Sequence[float], power: float = 0.5) -> np.ndarray:
@@ -69,14 +80,29 @@ class ContactMapModel(GraspModel):
 
     def __init__(self, *, hand_id: str = HAND_ID, num_points: int = 1024, contact_ids: bool = True,
                  sa=DEFAULT_SA, global_widths=DEFAULT_GLOBAL, fp_widths=((128, 128), (128, 64), (64, 64)),
-                 head_widths=(64,), norm: str = "batch", coord_scale: float = 0.1, contact_weight: float = 5.0):
+                 head_widths=(64,), norm: str = "batch", coord_scale: float = 0.1, contact_weight: float = 5.0,
+                 condition_on_grasp: bool = False):
         config = dict(hand_id=hand_id, num_points=int(num_points), contact_ids=bool(contact_ids),
                       sa=sa_to_json(sa), global_widths=list(global_widths),
                       fp_widths=[list(w) for w in fp_widths], head_widths=list(head_widths), norm=norm,
                       coord_scale=float(coord_scale), contact_weight=float(contact_weight))
+        if condition_on_grasp:  # absent from the unconditional model's config (its checkpoints predate it)
+            config["condition_on_grasp"] = True
         super().__init__(config)
         self.num_classes = NUM_CLASSES if contact_ids else 2
-        self.segmenter = PointNet2Segmenter(3, sa=sa, global_widths=global_widths, fp_widths=fp_widths,
+        self.condition_on_grasp = bool(condition_on_grasp)
+        self.coord_scale = float(coord_scale)
+        self.kinematics = None
+        if self.condition_on_grasp:
+            from adadex_drake.hand.spec import shadow_hand_spec
+            from adadex_drake.hand.torch_kinematics import TorchHandKinematics
+            spec = shadow_hand_spec()
+            if hand_id != spec.hand_id:
+                raise ValueError(f"the grasp-conditioned contact map knows the pads of {spec.hand_id!r} only, "
+                                 f"not of {hand_id!r}")
+            self.kinematics = TorchHandKinematics(spec)
+        in_channels = 3 + (GRASP_FEATURES if self.condition_on_grasp else 0)
+        self.segmenter = PointNet2Segmenter(in_channels, sa=sa, global_widths=global_widths, fp_widths=fp_widths,
                                             norm=norm, coord_scale=coord_scale)
         self.head = MLP(self.segmenter.out_channels, list(head_widths) + [self.num_classes], norm=norm,
                         last_act=False)
@@ -85,7 +111,10 @@ class ContactMapModel(GraspModel):
         self.register_buffer("stat_class_weights", w)
 
     def feature_layout(self) -> dict[str, list[str]]:
-        return {"p_obj": list(P_OBJ_COLUMNS)}
+        layout = {"p_obj": list(P_OBJ_COLUMNS)}
+        if self.condition_on_grasp:
+            layout["grasp"] = ["p_x", "p_y", "p_z", "q_w", "q_x", "q_y", "q_z"] + [f"j{i}" for i in range(22)]
+        return layout
 
     def set_class_weights_from_counts(self, counts: Sequence[float], power: float = 1.0) -> None:
         """Inverse-frequency weights (freq^-power) from per-class point counts (length num_classes).
@@ -98,16 +127,36 @@ class ContactMapModel(GraspModel):
             raise ValueError(f"need {self.num_classes} class counts, got {len(w)}")
         self.stat_class_weights.copy_(torch.as_tensor(w, dtype=torch.float32))
 
-    def forward(self, p_obj: torch.Tensor) -> torch.Tensor:
-        """p_obj (B, N, 6) -> logits (B, N, num_classes)."""
+    def grasp_features(self, xyz: torch.Tensor, grasp: torch.Tensor) -> torch.Tensor:
+        """(B, N, 24): each point's offset to the six pads at `grasp` (B, 29) and its distance to each,
+        over ``coord_scale`` (pads 1..6 in order; offsets first, x y z per pad)."""
+        if grasp.dim() != 2 or grasp.shape != (xyz.shape[0], 29):
+            raise ValueError(f"grasp must be (B, 29) [p, q wxyz, j] for {xyz.shape[0]} clouds; "
+                             f"got {tuple(grasp.shape)}")
+        if not torch.isfinite(grasp).all():
+            raise ValueError("grasp has non-finite values")
+        pads, _ = self.kinematics.pad_poses(grasp.to(self.kinematics.dtype))  # (B, 6, 3)
+        offset = (pads.to(xyz)[:, None, :, :] - xyz[:, :, None, :]) / self.coord_scale  # (B, N, 6, 3)
+        dist = offset.norm(dim=-1)  # (B, N, 6)
+        return torch.cat([offset.flatten(2), dist], dim=-1)
+
+    def forward(self, p_obj: torch.Tensor, grasp: torch.Tensor | None = None) -> torch.Tensor:
+        """p_obj (B, N, 6) [, grasp (B, 29), frame O, with ``condition_on_grasp``] -> logits (B, N, num_classes)."""
         if p_obj.dim() != 3 or p_obj.shape[-1] != 6:
             raise ValueError(f"p_obj must be (B, N, 6) [x y z r g b]; got {tuple(p_obj.shape)}")
-        return self.head(self.segmenter(p_obj[..., :3], p_obj[..., 3:6]))
+        feats = p_obj[..., 3:6]
+        if self.condition_on_grasp:
+            if grasp is None:
+                raise ValueError("this contact-map model is conditioned on a grasp: pass grasp (B, 29)")
+            feats = torch.cat([feats, self.grasp_features(p_obj[..., :3], grasp)], dim=-1)
+        elif grasp is not None:
+            raise ValueError("this contact-map model is not conditioned on a grasp (condition_on_grasp=False)")
+        return self.head(self.segmenter(p_obj[..., :3], feats))
 
     @torch.no_grad()
-    def predict(self, p_obj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, p_obj: torch.Tensor, grasp: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (labels (B, N) int64, probabilities (B, N, num_classes))."""
-        prob = self.forward(p_obj).softmax(-1)
+        prob = self.forward(p_obj, grasp).softmax(-1)
         return prob.argmax(-1), prob
 
     def targets(self, contact_map: torch.Tensor) -> torch.Tensor:
@@ -115,7 +164,7 @@ class ContactMapModel(GraspModel):
         return k if self.num_classes == NUM_CLASSES else collapse_contact_ids(k)
 
     def loss(self, batch):
-        logits = self.forward(batch["p_obj"])
+        logits = self.forward(batch["p_obj"], batch.get("target") if self.condition_on_grasp else None)
         target = self.targets(batch["contact_map"])
         # reduction="none" returns w[target] * nll per point; normalise by the weights like torch's mean.
         ce = nn.functional.cross_entropy(logits.transpose(1, 2), target, weight=self.stat_class_weights,

@@ -16,7 +16,8 @@ from adadex_drake.data.schema import NUM_OBJECT_POINTS
 from adadex_drake.models import diffuser  # noqa: F401 (registers the DexDiffuser baselines' kinds)
 from adadex_drake.models.checkpoints import CheckpointError, load_checkpoint
 
-KINDS = {"cmap": "contact_map", "pose": "pose_generator", "classifier": "classifier", "adapter": "adapter",
+KINDS = {"cmap": "contact_map", "grasp_cmap": "contact_map",
+         "pose": "pose_generator", "classifier": "classifier", "adapter": "adapter",
          # The DexDiffuser baselines (`adadex_drake.models.diffuser`; methods diffuser, diffuser-vt):
          "diffuser": "diffuser", "diffuser_evaluator": "diffuser_evaluator",
          "diffuser_evaluator_vt": "diffuser_evaluator"}

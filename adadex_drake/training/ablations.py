@@ -31,6 +31,9 @@ from dataclasses import dataclass, field
 from adadex_drake.training.errors import TrainingError
 
 MODELS = ("cmap", "pose", "classifier", "adapter")
+#: models trained one at a time beside the four (not by `train all`, no ablations): the grasp-conditioned
+#: contact map (`models.contact_map.ContactMapModel(condition_on_grasp=True)`).
+EXTRA_MODELS = ("grasp_cmap",)
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@ A `Task` holds everything model-specific; `adadex_drake.training.loop.train` run
 | task       | model (KIND)                       | data (split by object, `adadex_drake.data.dataset`)       |
 |------------|------------------------------------|------------------------------------------------------------|
 | cmap       | ContactMapModel (contact_map)      | GraspAttemptDataset(successes_only=True): p_obj -> contact_map |
+| grasp_cmap | ContactMapModel(condition_on_grasp) | GraspAttemptDataset (every attempt): (p_obj, target) -> contact_map |
 | pose       | GraspPoseGenerator (pose_generator)| the same: (p_obj, one-hot contact_map) -> the commanded grasp |
 | classifier | GraspClassifier / ImageGraspClassifier | GraspAttemptDataset (every attempt): (p_vt, hand_cloud, state) -> success |
 | adapter    | GraspAdapter (adapter)             | AdaptationPairDataset(metric): (p_vt_f, state_f) -> correction |
@@ -28,6 +29,8 @@ Validation metrics and the trivial reference each must beat (``baseline_*`` keys
 - cmap: the weighted cross-entropy (the best epoch's criterion) vs the best constant class distribution;
   mean IoU over the contact classes and binary contact IoU of the arg-max labels vs "all no contact"
   (IoU 0) and "the training set's most frequent pad everywhere"; AUROC of P(contact) per point (vs 0.5).
+- grasp_cmap: the same, and the geometric reference it has to beat: every point within the tactile mapping
+  radius (1.2 cm) of a pad at the commanded grasp labelled with the nearest such pad (``baseline_geometry_*``).
 - pose: position error (m), rotation geodesic angle (rad), joint MSE (rad^2) and ``pose_cost`` (the
   training loss's reconstruction terms: normalised position MSE + rotation-matrix MSE + range-normalised
   joint MSE); reference: the training-mean pose (mean p, chordal-mean q, mean j) for every object.
@@ -52,13 +55,21 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from adadex_drake.config.tactile import TactileConfig
 from adadex_drake.data.dataset import AdaptationPairDataset, GraspAttemptDataset, validation_objects
 from adadex_drake.data.pairs import METRICS, read_pairs
 from adadex_drake.data.schema import SchemaError
 from adadex_drake.data.store import AttemptStore
 from adadex_drake.hand.spec import HAND_ID
 from adadex_drake.models.common import GraspModel
-from adadex_drake.training.ablations import MODELS, applies_to, classifier_folder_for_adapter, get_ablation, run_folder
+from adadex_drake.training.ablations import (
+    EXTRA_MODELS,
+    MODELS,
+    applies_to,
+    classifier_folder_for_adapter,
+    get_ablation,
+    run_folder,
+)
 from adadex_drake.training.errors import DataError, TrainingError
 from adadex_drake.training.metrics import confusion_matrix, iou_metrics, mean_quaternion, plot_reliability, state_errors
 
@@ -83,6 +94,7 @@ DEFAULTS = {
     # pairs). The adapter is the one that wants far more (the paper: three GPU days): 40 epochs are only
     # ~400 optimizer steps at batch 256.
     "cmap": Defaults(32, 1e-3, 30),
+    "grasp_cmap": Defaults(32, 1e-3, 10),
     "pose": Defaults(32, 1e-3, 30),
     "classifier": Defaults(128, 3e-4, 20),
     # The adapter: batch 64 / lr 1e-3, not the paper's 256 / 1e-4: 256 leaves ~5 steps an epoch on the
@@ -109,6 +121,7 @@ MODEL_PRESETS: dict[str, dict[str, dict]] = {
     # Small networks for smoke runs and tests (minutes -> seconds); not for real training.
     "tiny": {
         "cmap": dict(sa=_SA, global_widths=_GLOBAL, fp_widths=[[32], [32], [32]], head_widths=[32]),
+        "grasp_cmap": dict(sa=_SA, global_widths=_GLOBAL, fp_widths=[[32], [32], [32]], head_widths=[32]),
         "pose": dict(sa=_SA, global_widths=_GLOBAL, head_widths=[64, 64]),
         "classifier": dict(obj_sa=_SA, hand_sa=_HAND_SA, global_widths=_GLOBAL, d_model=32, heads=2,
                            state_widths=[32], head_widths=[64]),
@@ -117,7 +130,7 @@ MODEL_PRESETS: dict[str, dict[str, dict]] = {
                         time_dim=16),
     },
 }
-_CONFIG_KEYS = ("cmap", "pose", "classifier", "image_classifier", "adapter")
+_CONFIG_KEYS = ("cmap", "grasp_cmap", "pose", "classifier", "image_classifier", "adapter")
 
 
 def resolve_model_config(value: str | dict | None, presets: dict[str, dict[str, dict]] = MODEL_PRESETS,
@@ -178,8 +191,8 @@ class TrainConfig:
     command: str = ""
 
     def __post_init__(self):
-        if self.model not in MODELS:
-            raise TrainingError(f"unknown model {self.model!r}; choose from {', '.join(MODELS)}")
+        if self.model not in MODELS + EXTRA_MODELS:
+            raise TrainingError(f"unknown model {self.model!r}; choose from {', '.join(MODELS + EXTRA_MODELS)}")
         d = DEFAULTS[self.model]
         self.epochs = d.epochs if self.epochs is None else int(self.epochs)
         self.batch_size = d.batch_size if self.batch_size is None else int(self.batch_size)
@@ -402,14 +415,16 @@ class CmapTask(Task):
     name = "cmap"
     main_metric = "val_loss"
     baseline_key = "baseline_prior_loss"
+    successes_only = True  # which attempts are samples, what they are called, and the keys they carry
+    samples = "successful attempts"
+    sample_keys = ("p_obj", "contact_map", "success")
 
     def datasets(self):
-        tr, va = self._attempts("train", True), self._attempts("val", True)
-        self.data_counts = {"samples": "successful attempts"}
-        self._check_split(tr, "train", "successful attempts (the contact maps of successes are the targets)")
-        self._check_split(va, "val", "successful attempts")
-        keys = ("p_obj", "contact_map", "success")
-        return self._limit(Rows.of(tr, keys)), Rows.of(va, keys)
+        tr, va = self._attempts("train", self.successes_only), self._attempts("val", self.successes_only)
+        self.data_counts = {"samples": self.samples}
+        self._check_split(tr, "train", f"{self.samples} (their contact maps are the targets)")
+        self._check_split(va, "val", self.samples)
+        return self._limit(Rows.of(tr, self.sample_keys)), Rows.of(va, self.sample_keys)
 
     def build_model(self, train):
         from adadex_drake.models.contact_map import ContactMapModel
@@ -422,8 +437,11 @@ class CmapTask(Task):
     def set_statistics(self, model, train):
         model.set_class_weights_from_counts(self._counts(model, train.tensors["contact_map"]))
 
+    def _forward(self, model, batch):
+        return model(batch["p_obj"])
+
     def stats_forward(self, model, batch):
-        model(batch["p_obj"])
+        self._forward(model, batch)
 
     @torch.no_grad()
     def validate(self, model, loader, device):
@@ -433,7 +451,7 @@ class CmapTask(Task):
         p_contact, is_contact = [], []
         for batch in loader:
             b = self.prepare(batch, device)
-            prob = model(b["p_obj"]).softmax(-1)
+            prob = self._forward(model, b).softmax(-1)
             target = model.targets(b["contact_map"])
             conf += confusion_matrix(prob.argmax(-1), target, C)
             p_contact.append((1.0 - prob[..., 0]).reshape(-1).cpu())
@@ -462,6 +480,59 @@ class CmapTask(Task):
                 "baseline_majority_pad": majority, "baseline_majority_miou": maj["miou"],
                 "baseline_majority_contact_iou": maj["contact_iou"], "baseline_contact_auroc": 0.5,
                 "val_contact_fraction": float((target > 0).float().mean())}
+
+
+class GraspCmapTask(CmapTask):
+    """The contact map a given grasp leaves: (P_obj, the commanded grasp) -> per-point pad class.
+
+    Trained on every attempt (a failed grasp's touch is a map too; the loss has no success mask), validated
+    like the cmap task and against the geometric reference of `geometry_labels`: what the model adds to
+    the pads' own positions at the grasp.
+    """
+
+    name = "grasp_cmap"
+    successes_only = False
+    samples = "attempts"
+    sample_keys = ("p_obj", "contact_map", "target")
+
+    def model_kwargs(self) -> dict:
+        return {**super().model_kwargs(), "condition_on_grasp": True}
+
+    def _forward(self, model, batch):
+        return model(batch["p_obj"], batch["target"])
+
+    def set_statistics(self, model, train):
+        """Every class weighs 1: the plain cross-entropy, whose arg-max is the calibrated map. (The cmap
+        task's inverse-frequency weights keep a multimodal per-point model off "no contact everywhere";
+        given the grasp the map is unimodal, and those weights would make the arg-max mark 5-15x too many
+        points.)"""
+        model.set_class_weights_from_counts(self._counts(model, train.tensors["contact_map"]), power=0.0)
+
+    @torch.no_grad()
+    def baselines(self, model, train, val):
+        out = super().baselines(model, train, val)
+        labels = []
+        for i in range(0, len(val), 64):
+            p_obj, grasp = val.tensors["p_obj"][i:i + 64], val.tensors["target"][i:i + 64]
+            labels.append(geometry_labels(model, p_obj[..., :3], grasp))
+        target = model.targets(val.tensors["contact_map"])
+        geo = iou_metrics(confusion_matrix(model.targets(torch.cat(labels)), target, model.num_classes))
+        out.update({"baseline_geometry_miou": geo["miou"], "baseline_geometry_contact_iou": geo["contact_iou"],
+                    "baseline_geometry_accuracy": geo["accuracy"]})
+        return out
+
+
+#: the tactile mapping radius the measured maps are drawn with (m; the scenario's ``tactile.mapping_radius``).
+GEOMETRY_RADIUS = TactileConfig().mapping_radius
+
+
+def geometry_labels(model, xyz: torch.Tensor, grasp: torch.Tensor, radius: float = GEOMETRY_RADIUS) -> torch.Tensor:
+    """The no-model map of grasps (B, 29) on clouds (B, N, 3), frame O: each point within `radius` (m) of a pad
+    labelled with the nearest pad (1..6), else 0 (pads from the grasp-conditioned `model`'s kinematics)."""
+    pads, _ = model.kinematics.pad_poses(grasp.to(model.kinematics.dtype))
+    d = torch.cdist(xyz.to(pads), pads)  # (B, N, 6)
+    dmin, k = d.min(-1)
+    return torch.where(dmin < radius, k + 1, torch.zeros_like(k))
 
 
 class PoseTask(Task):
@@ -823,7 +894,7 @@ class AdapterTask(Task):
         return info
 
 
-TASKS = {"cmap": CmapTask, "pose": PoseTask, "classifier": ClassifierTask, "adapter": AdapterTask}
+TASKS = {"cmap": CmapTask, "grasp_cmap": GraspCmapTask, "pose": PoseTask, "classifier": ClassifierTask, "adapter": AdapterTask}
 
 
 def make_task(cfg: TrainConfig) -> Task:
