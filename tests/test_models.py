@@ -617,7 +617,8 @@ def test_grasp_conditioned_map_reads_the_grasp_and_refuses_to_run_without_it(tmp
         TINY["contact_map"](condition_on_grasp=True, hand_id="another_hand")
     save_checkpoint(model, tmp_path, {}, {})
     loaded = load_checkpoint(tmp_path, expected_kind="contact_map", num_points=N)
-    assert loaded.condition_on_grasp and "grasp" in read_checkpoint_meta(tmp_path / "contact_map.json")["feature_layout"]
+    assert loaded.condition_on_grasp
+    assert "grasp" in read_checkpoint_meta(tmp_path / "contact_map.json")["feature_layout"]
     with torch.no_grad():
         torch.testing.assert_close(loaded(batch["p_obj"], s1), a, rtol=0, atol=0)
 
