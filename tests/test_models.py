@@ -653,4 +653,8 @@ def test_grasp_conditioned_map_learns_the_touch_of_the_grasp():
     with torch.no_grad():
         pred = model.predict(p_obj, s)[0]
     assert float(loss.detach()) < 0.3 * first
+    # Labels at a threshold: the most probable pad where P(contact) reaches it.
+    prob = torch.tensor([[[0.6, 0.1, 0.3, 0, 0, 0, 0], [0.9, 0.05, 0, 0, 0, 0.05, 0]]])
+    assert ContactMapModel.labels_at(prob, 0.35).tolist() == [[2, 0]]
+    assert ContactMapModel.labels_at(prob, 0.1).tolist() == [[2, 1]]
     assert (pred == labels).float().mean() > 0.9

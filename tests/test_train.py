@@ -307,6 +307,10 @@ def test_grasp_cmap_trains_on_every_attempt_against_the_geometric_reference(stor
     model = load_checkpoint(out / "grasp_cmap" / "best", expected_kind="contact_map")
     assert model.condition_on_grasp
     torch.testing.assert_close(model.stat_class_weights, torch.ones(7))  # plain cross-entropy
+    final = summary["final"]
+    assert float(model.stat_contact_threshold) == pytest.approx(final["val_threshold"])
+    assert 0 < final["val_threshold"] <= 0.5
+    assert 0 <= final["val_threshold_contact_iou"] <= 1
     # The geometric reference on a hand-made case: a point on each pad gets that pad, a far one none.
     s = torch.as_tensor(_rows(1, np.random.default_rng(1))["target"], dtype=torch.float32)
     pads, _ = model.kinematics.pad_poses(s)

@@ -9,7 +9,11 @@ unimodal") the model also takes a grasp ``grasp`` (B, 29) in frame O (the comman
 [p, q wxyz, j]) and predicts the map *that grasp* leaves: every point gets, beside its colour, its offset to
 each of the six pads at the grasp and the distance to it (`TorchHandKinematics.pad_poses`, divided by
 ``coord_scale``; 24 more input channels). It is trained on every attempt of a store (a failed grasp leaves
-a map too) and is compared with the geometric reference, the pads' own neighbourhoods at the grasp, by
+a map too) with the plain cross-entropy, so its probabilities are calibrated; a point is labelled in
+contact when P(contact) = 1 - p_0 reaches ``stat_contact_threshold`` (the threshold of the best contact IoU
+on the training run's validation objects, set by the grasp_cmap task; a point touched by a given grasp is
+seldom more likely touched than not, so the arg-max would label almost nothing), with the pad of highest
+probability. It is compared with the geometric reference, the pads' own neighbourhoods at the grasp, by
 `benchmarks/contact_map_quality.py`.
 
 Loss: class-weighted cross-entropy (paper Eq. 4) against the contact map of a *successful* grasp
@@ -109,6 +113,8 @@ class ContactMapModel(GraspModel):
         w = torch.full((self.num_classes,), float(contact_weight))
         w[0] = 1.0
         self.register_buffer("stat_class_weights", w)
+        if self.condition_on_grasp:
+            self.register_buffer("stat_contact_threshold", torch.tensor(0.5))
 
     def feature_layout(self) -> dict[str, list[str]]:
         layout = {"p_obj": list(P_OBJ_COLUMNS)}
@@ -155,9 +161,18 @@ class ContactMapModel(GraspModel):
 
     @torch.no_grad()
     def predict(self, p_obj: torch.Tensor, grasp: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (labels (B, N) int64, probabilities (B, N, num_classes))."""
+        """-> (labels (B, N) int64, probabilities (B, N, num_classes)): the arg-max, or for the
+        grasp-conditioned model `labels_at`."""
         prob = self.forward(p_obj, grasp).softmax(-1)
+        if self.condition_on_grasp:
+            return self.labels_at(prob, float(self.stat_contact_threshold)), prob
         return prob.argmax(-1), prob
+
+    @staticmethod
+    def labels_at(prob: torch.Tensor, threshold: float) -> torch.Tensor:
+        """(B, N) labels of probabilities (B, N, C): the most probable pad where 1 - p_0 >= threshold, else 0."""
+        pad = prob[..., 1:].argmax(-1) + 1
+        return torch.where(1.0 - prob[..., 0] >= threshold, pad, torch.zeros_like(pad))
 
     def targets(self, contact_map: torch.Tensor) -> torch.Tensor:
         k = contact_map.long()

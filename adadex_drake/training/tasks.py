@@ -501,6 +501,31 @@ class GraspCmapTask(CmapTask):
     def _forward(self, model, batch):
         return model(batch["p_obj"], batch["target"])
 
+    #: the contact thresholds tried on the validation objects after every epoch (`validate`)
+    thresholds = tuple(np.round(np.arange(0.05, 0.55, 0.05), 2))
+
+    @torch.no_grad()
+    def validate(self, model, loader, device):
+        """The cmap task's metrics, then the contact threshold of the best contact IoU on these validation
+        objects, stored in the model (`stat_contact_threshold`, saved with the checkpoint), with the IoUs
+        of the labels at it (``val_threshold_*``)."""
+        out, extras = super().validate(model, loader, device)
+        C = model.num_classes
+        confs = {t: np.zeros((C, C), dtype=np.int64) for t in self.thresholds}
+        for batch in loader:
+            b = self.prepare(batch, device)
+            prob = self._forward(model, b).softmax(-1)
+            target = model.targets(b["contact_map"])
+            for t in self.thresholds:
+                confs[t] += confusion_matrix(model.labels_at(prob, t), target, C)
+        scores = {t: iou_metrics(c) for t, c in confs.items()}
+        best = max(self.thresholds, key=lambda t: scores[t]["contact_iou"])
+        model.stat_contact_threshold.fill_(float(best))
+        out.update({"val_threshold": float(best), "val_threshold_contact_iou": scores[best]["contact_iou"],
+                    "val_threshold_miou": scores[best]["miou"],
+                    "val_threshold_contact_fraction": float(confs[best][:, 1:].sum() / confs[best].sum())})
+        return out, extras
+
     def set_statistics(self, model, train):
         """Every class weighs 1: the plain cross-entropy, whose arg-max is the calibrated map. (The cmap
         task's inverse-frequency weights keep a multimodal per-point model off "no contact everywhere";
