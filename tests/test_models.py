@@ -601,10 +601,19 @@ def test_grasp_conditioned_map_reads_the_grasp_and_refuses_to_run_without_it(tmp
         a, b = model(batch["p_obj"], s1), model(batch["p_obj"], s2)
     assert a.shape == (B, N, 7) and not torch.allclose(a, b)
     feats = model.grasp_features(batch["p_obj"][..., :3], s1)
-    assert feats.shape == (B, N, 24)
+    assert feats.shape == (B, N, 30)
     pads, _ = model.kinematics.pad_poses(s1)
-    # The distance channels are each point's distance to each pad over coord_scale (0.1 m).
-    torch.testing.assert_close(feats[..., 18:] * 0.1, torch.cdist(batch["p_obj"][..., :3], pads), atol=1e-5, rtol=0)
+    # The distance channels are each point's distance to each pad over coord_scale (0.1 m), the last six
+    # the one-hot of the nearest pad within 1.2 cm (the geometric reference's label).
+    d = torch.cdist(batch["p_obj"][..., :3], pads)
+    torch.testing.assert_close(feats[..., 18:24] * 0.1, d, atol=1e-5, rtol=0)
+    from adadex_drake.training.tasks import geometry_labels
+    near = batch["p_obj"][..., :3].clone()
+    near[:, :6] = pads + 0.004  # six points 7 mm from their pads
+    onehot = model.grasp_features(near, s1)[..., 24:]
+    ref = geometry_labels(model, near, s1)
+    assert (ref[:, :6] == torch.arange(1, 7)).all()
+    assert torch.equal(torch.where(onehot.sum(-1) > 0, onehot.argmax(-1) + 1, 0), ref)
     with pytest.raises(ValueError, match="conditioned on a grasp"):
         model(batch["p_obj"])
     with pytest.raises(ValueError, match=r"\(B, 29\)"):

@@ -8,7 +8,9 @@ With ``condition_on_grasp=True`` (issue 17's "a map conditioned on a coarse gras
 unimodal") the model also takes a grasp ``grasp`` (B, 29) in frame O (the commanded pre-squeeze state
 [p, q wxyz, j]) and predicts the map *that grasp* leaves: every point gets, beside its colour, its offset to
 each of the six pads at the grasp and the distance to it (`TorchHandKinematics.pad_poses`, divided by
-``coord_scale``; 24 more input channels). It is trained on every attempt of a store (a failed grasp leaves
+``coord_scale``), and the geometric reference's label as a one-hot (the nearest pad, where it is within
+``touch_radius``, the tactile mapping radius; 30 more input channels), so the network starts from the
+geometry and learns what the grasp's closing changes. It is trained on every attempt of a store (a failed grasp leaves
 a map too) with the plain cross-entropy, so its probabilities are calibrated; a point is labelled in
 contact when P(contact) = 1 - p_0 reaches ``stat_contact_threshold`` (the threshold of the best contact IoU
 on the training run's validation objects, set by the grasp_cmap task; a point touched by a given grasp is
@@ -49,8 +51,9 @@ from adadex_drake.models.pointnet2 import DEFAULT_GLOBAL, DEFAULT_SA, MLP, Point
 
 __all__ = ["GRASP_FEATURES", "ContactMapModel", "inverse_sqrt_class_weights"]
 
-#: per-point input channels of the grasp-conditioned model: offset (3) and distance (1) to each of 6 pads.
-GRASP_FEATURES = 6 * 4
+#: per-point input channels of the grasp-conditioned model: offset (3) and distance (1) to each of 6 pads,
+#: and the one-hot of the pad within the touch radius nearest to the point (6).
+GRASP_FEATURES = 6 * 5
 
 
 def inverse_sqrt_class_weights(counts: Sequence[float], power: float = 0.5) -> np.ndarray:
@@ -85,17 +88,18 @@ class ContactMapModel(GraspModel):
     def __init__(self, *, hand_id: str = HAND_ID, num_points: int = 1024, contact_ids: bool = True,
                  sa=DEFAULT_SA, global_widths=DEFAULT_GLOBAL, fp_widths=((128, 128), (128, 64), (64, 64)),
                  head_widths=(64,), norm: str = "batch", coord_scale: float = 0.1, contact_weight: float = 5.0,
-                 condition_on_grasp: bool = False):
+                 condition_on_grasp: bool = False, touch_radius: float = 0.012):
         config = dict(hand_id=hand_id, num_points=int(num_points), contact_ids=bool(contact_ids),
                       sa=sa_to_json(sa), global_widths=list(global_widths),
                       fp_widths=[list(w) for w in fp_widths], head_widths=list(head_widths), norm=norm,
                       coord_scale=float(coord_scale), contact_weight=float(contact_weight))
         if condition_on_grasp:  # absent from the unconditional model's config (its checkpoints predate it)
-            config["condition_on_grasp"] = True
+            config.update(condition_on_grasp=True, touch_radius=float(touch_radius))
         super().__init__(config)
         self.num_classes = NUM_CLASSES if contact_ids else 2
         self.condition_on_grasp = bool(condition_on_grasp)
         self.coord_scale = float(coord_scale)
+        self.touch_radius = float(touch_radius)
         self.kinematics = None
         if self.condition_on_grasp:
             from adadex_drake.hand.spec import shadow_hand_spec
@@ -134,8 +138,9 @@ class ContactMapModel(GraspModel):
         self.stat_class_weights.copy_(torch.as_tensor(w, dtype=torch.float32))
 
     def grasp_features(self, xyz: torch.Tensor, grasp: torch.Tensor) -> torch.Tensor:
-        """(B, N, 24): each point's offset to the six pads at `grasp` (B, 29) and its distance to each,
-        over ``coord_scale`` (pads 1..6 in order; offsets first, x y z per pad)."""
+        """(B, N, 30): each point's offset to the six pads at `grasp` (B, 29) and its distance to each, over
+        ``coord_scale`` (pads 1..6 in order; offsets first, x y z per pad), then the one-hot of the nearest
+        pad where it is within ``touch_radius`` (zeros elsewhere)."""
         if grasp.dim() != 2 or grasp.shape != (xyz.shape[0], 29):
             raise ValueError(f"grasp must be (B, 29) [p, q wxyz, j] for {xyz.shape[0]} clouds; "
                              f"got {tuple(grasp.shape)}")
@@ -144,7 +149,9 @@ class ContactMapModel(GraspModel):
         pads, _ = self.kinematics.pad_poses(grasp.to(self.kinematics.dtype))  # (B, 6, 3)
         offset = (pads.to(xyz)[:, None, :, :] - xyz[:, :, None, :]) / self.coord_scale  # (B, N, 6, 3)
         dist = offset.norm(dim=-1)  # (B, N, 6)
-        return torch.cat([offset.flatten(2), dist], dim=-1)
+        dmin, nearest = dist.min(-1)
+        touch = nn.functional.one_hot(nearest, 6).to(dist) * (dmin < self.touch_radius / self.coord_scale)[..., None]
+        return torch.cat([offset.flatten(2), dist, touch], dim=-1)
 
     def forward(self, p_obj: torch.Tensor, grasp: torch.Tensor | None = None) -> torch.Tensor:
         """p_obj (B, N, 6) [, grasp (B, 29), frame O, with ``condition_on_grasp``] -> logits (B, N, num_classes)."""
