@@ -20,12 +20,14 @@ centroid (cm), the grasp line's tilt, the contacts' local flatness.
 `--touch` prints, per file, what a touch-then-choose policy would lift: try the hypotheses in their order
 (up to K), close on each, and lift the first whose pre-lift touch has the thumb and at least `n` pads in
 contact (else the K-th: where the hand is). No learning, no fit: the recorded touch of each candidate.
-With `--predicted-touch` the same policy runs on the touch the grasp-conditioned contact map *predicts*
-before contact (`candidate_oracle.py --grasp-cmap`: a pad touches where it labels >= 3 points), so the
-chosen hypothesis is the first grasp itself; and how often the predicted pads agree with the recorded ones.
+With `--predicted-touch CHECKPOINT` (a model of `python -m adadex_drake.train grasp_cmap`) the same
+policy runs on the touch that grasp-conditioned contact map *predicts* before contact (a pad touches where it
+labels >= 3 points; the scene re-observed, or the prediction `candidate_oracle.py --grasp-cmap` recorded),
+so the chosen hypothesis is the first grasp itself; and how often the predicted pads agree with the
+recorded ones.
 
     python benchmarks/candidate_ranker_cv.py results/cand_s11.jsonl results/cand_se_s12.jsonl \
-        [--geometry] [--evaluator] [--touch] [--predicted-touch] [--seed 0]
+        [--geometry] [--evaluator] [--touch] [--predicted-touch runs/NAME/grasp_cmap/best] [--seed 0]
 """
 
 import argparse
@@ -78,13 +80,33 @@ def scene_features(row: dict) -> tuple[np.ndarray, np.ndarray] | None:
     return np.asarray(x, dtype=np.float32), np.asarray([float(c["success"]) for c in cands], dtype=np.float32)
 
 
-def observed_cloud(row: dict) -> np.ndarray:
-    """The scene's object cloud (N, 3) in W, observed as `candidate_oracle.py` observed it."""
+def observed_cloud(row: dict, rgb: bool = False):
+    """The scene's object cloud (N, 3) in W, observed as `candidate_oracle.py` observed it (with `rgb`:
+    (xyz, rgb (N, 3)))."""
     from adadex_drake.config.scenario import load_scenario
     from adadex_drake.data.executor import AttemptExecutor
 
     scenario = load_scenario(data="contact: point\n").for_trial(row["object"], row["scene_seed"])
-    return AttemptExecutor(scenario).observe(np.random.default_rng(row["scene_seed"])).xyz_W
+    obs = AttemptExecutor(scenario).observe(np.random.default_rng(row["scene_seed"]))
+    return (obs.xyz_W, obs.rgb) if rgb else obs.xyz_W
+
+
+def add_predicted_touch(row: dict, model) -> None:
+    """Fills each executed candidate's `predicted_pad_points` (points the grasp-conditioned `model` labels
+    with each pad 1..6 at the candidate's recorded state) where the candidate oracle did not record them."""
+    from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, state_to_C
+
+    todo = [c for c in row["candidates"] if "state" in c and "predicted_pad_points" not in c]
+    if not todo:
+        return
+    xyz, rgb = observed_cloud(row, rgb=True)
+    p_WC = cloud_frame(xyz)
+    p_obj = torch.as_tensor(np.concatenate([cloud_to_C(xyz, p_WC), rgb], axis=1), dtype=torch.float32)[None]
+    states = torch.as_tensor(np.stack([state_to_C(np.asarray(c["state"]), p_WC).to_vector() for c in todo]),
+                             dtype=torch.float32)
+    labels = model.predict(p_obj.expand(len(todo), -1, -1), states)[0].numpy()
+    for c, lab in zip(todo, labels):
+        c["predicted_pad_points"] = [int((lab == k).sum()) for k in range(1, 7)]
 
 
 def geometry_features(cloud: np.ndarray, targets: dict, k: int = 16) -> np.ndarray:
@@ -114,32 +136,39 @@ def geometry_features(cloud: np.ndarray, targets: dict, k: int = 16) -> np.ndarr
                      (mid[2] - centre[2]) * 100.0, abs(u[2]), 10.0 * np.mean(flatness)], dtype=np.float32)
 
 
-def touch_then_choose(rows: list[dict], tries: int, min_pads: int, predicted: bool = False) -> list[bool]:
+#: which touch a touch-then-choose policy reads: the recorded pre-lift touch, the grasp-conditioned map's
+#: prediction before contact, or the geometric one (the pads within the 1.2 cm touch radius of the cloud at
+#: the pre-squeeze grasp).
+TOUCHES = {"recorded": lambda c: c["touch_pads"], "predicted": lambda c: predicted_pads(c),
+           "geometry": lambda c: [k + 1 for k, d in enumerate(c["pad_surface_m"]) if d < 0.012]}
+
+
+def touch_then_choose(rows: list[dict], tries: int, min_pads: int, touch: str = "recorded") -> list[bool]:
     """Per scene with all whole-object hypotheses executed: the outcome of the first of the first `tries`
-    hypotheses whose touch has the thumb (pad 5) and >= `min_pads` pads in contact, else of the last tried
-    (`predicted`: the touch predicted before contact, else of the first)."""
-    out = []
+    hypotheses whose touch (`TOUCHES`) has the thumb (pad 5) and >= `min_pads` pads in contact, else of the
+    last tried (a predicted touch: of the first, where nothing has moved)."""
+    out, pads = [], TOUCHES[touch]
     for row in rows:
-        cands = whole_object_hypotheses(row, "predicted_pad_points" if predicted else "touch_pads")
+        cands = whole_object_hypotheses(row, "predicted_pad_points" if touch == "predicted" else "touch_pads")
         if cands is None or any("touch_pads" not in c for c in cands):
             continue
         tried = cands[:tries]
-        touch = (lambda c: predicted_pads(c)) if predicted else (lambda c: c["touch_pads"])
-        good = [c for c in tried if 5 in touch(c) and len(touch(c)) >= min_pads]
-        fallback = tried[0] if predicted else tried[-1]
+        good = [c for c in tried if 5 in pads(c) and len(pads(c)) >= min_pads]
+        fallback = tried[-1] if touch == "recorded" else tried[0]
         out.append(bool((good[0] if good else fallback)["success"]))
     return out
 
 
-def touch_agreement(rows: list[dict]) -> tuple[float, float, int]:
-    """(share of pads whose predicted contact matches the recorded one, share of candidates whose predicted
-    pad set is exactly the recorded one, candidates) over executed candidates with a prediction."""
+def touch_agreement(rows: list[dict], touch: str) -> tuple[float, float, int]:
+    """(share of pads whose `touch` contact matches the recorded one, share of candidates whose pad set is
+    exactly the recorded one, candidates) over the executed candidates that have it."""
     pads, exact, n = [], [], 0
     for row in rows:
         for c in row["candidates"]:
-            if "predicted_pad_points" not in c or "touch_pads" not in c:
+            try:
+                pred, real = set(TOUCHES[touch](c)), set(c["touch_pads"])
+            except KeyError:
                 continue
-            pred, real = set(predicted_pads(c)), set(c["touch_pads"])
             pads.extend((k in pred) == (k in real) for k in range(1, 7))
             exact.append(pred == real)
             n += 1
@@ -170,8 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--geometry", action="store_true", help="add analytic features (re-observes every scene)")
     p.add_argument("--evaluator", action="store_true", help="add the vision evaluator's logit as a feature")
     p.add_argument("--touch", action="store_true", help="also the touch-then-choose policy, per file")
-    p.add_argument("--predicted-touch", action="store_true",
-                   help="also that policy on the grasp-conditioned map's predicted touch, per file")
+    p.add_argument("--predicted-touch", metavar="CHECKPOINT",
+                   help="also that policy on this grasp-conditioned contact map's predicted touch, per file")
     p.add_argument("--seed", type=int, default=0, help="seeds the assignment of objects to folds")
     args = p.parse_args(argv)
     torch.set_num_threads(1)  # deterministic reductions in the fits
@@ -227,18 +256,27 @@ def main(argv=None) -> int:
     if args.predicted_touch:
         print("predict-then-choose (lifts; the first of K hypotheses whose PREDICTED touch has the thumb and >= n "
               "pads, else the first):")
+        from adadex_drake.data.schema import NUM_OBJECT_POINTS
+        from adadex_drake.models.checkpoints import load_checkpoint
+        model = load_checkpoint(args.predicted_touch, expected_kind="contact_map", num_points=NUM_OBJECT_POINTS).eval()
+        if not getattr(model, "condition_on_grasp", False):
+            p.error(f"{args.predicted_touch}: not a grasp-conditioned contact map (`train grasp_cmap`)")
         for f in args.files:
             rows = scene_rows(f)
-            done = touch_then_choose(rows, 1, 3, predicted=True)
+            for row in rows:
+                add_predicted_touch(row, model)
+            done = touch_then_choose(rows, 1, 3, "predicted")
             if not done:
-                print(f"  {f}: no candidate with a predicted touch (run candidate_oracle.py --grasp-cmap)")
+                print(f"  {f}: no scene with every whole-object hypothesis executed")
                 continue
-            cells = [f"K {k}, n {n}: {np.mean(touch_then_choose(rows, k, n, predicted=True)):.0%}"
-                     for k in (1, 2, 3, 8) for n in (2, 3, 4)]
-            agree, exact, n = touch_agreement(rows)
-            print(f"  {f} ({len(done)} scenes): " + "; ".join(cells)
-                  + f"\n    predicted vs recorded touch, {n} candidates: {agree:.0%} of the pads agree, "
-                  f"{exact:.0%} of the pad sets are exact")
+            print(f"  {f} ({len(done)} scenes):")
+            for touch in ("predicted", "geometry"):
+                cells = [f"K {k}, n {n}: {np.mean(touch_then_choose(rows, k, n, touch)):.0%}"
+                         for k in (2, 3, 8) for n in (2, 3, 4)]
+                agree, exact, n = touch_agreement(rows, touch)
+                print(f"    {touch:<9} touch: " + "; ".join(cells)
+                      + f"\n              against the recorded touch, {n} candidates: {agree:.0%} of the pads "
+                      f"agree, {exact:.0%} of the pad sets are exact")
     return 0
 
 
