@@ -179,6 +179,18 @@ def _base_model(ctx: MethodContext, name: str, method: str):
                           f"{_TRAIN_HINT}") from None
 
 
+def _optional_model(ctx: MethodContext, name: str):
+    """The weights folder's `name` model, or None when the folder has none (a model that only changes what
+    is displayed, such as the grasp-conditioned contact map)."""
+    from adadex_drake.models.checkpoints import CheckpointError
+    from adadex_drake.models.pretrained import KINDS, _checkpoint
+    try:
+        path = _checkpoint(ctx.weights_dir(), name)
+    except CheckpointError:
+        return None
+    return _cached_load(path, KINDS[name])
+
+
 def _ablation_model(ctx: MethodContext, name: str, ablation: str, method: str):
     from adadex_drake.models.checkpoints import CheckpointError
     from adadex_drake.models.pretrained import KINDS
@@ -227,14 +239,16 @@ def map_grasp_config(ctx: MethodContext):
 
 
 def _learned_proposer(ctx, cmap, pose, scenario=None):
-    """The learned proposer; with a scenario, its grasp decoded from the contact map (`MapGraspConfig`),
-    without one the pose generator's regressed grasp (the paper's h'_psi2 output)."""
+    """The learned proposer; with a scenario, its grasp decoded from the contact map (`MapGraspConfig`) and,
+    where the weights have one, the chosen grasp's map predicted by the grasp-conditioned contact map (what
+    MeshCat draws); without one the pose generator's regressed grasp (the paper's h'_psi2 output)."""
     from adadex_drake.systems.grasp_pose_generator import LearnedGraspProposer
     n = ctx.num_candidates if getattr(pose, "latent_dim", 0) else 1
     if scenario is None:
         return LearnedGraspProposer(cmap, pose, num_candidates=n, seed=ctx.seed % (2**31))
     return LearnedGraspProposer(cmap, pose, num_candidates=n, seed=ctx.seed % (2**31),
-                                decoder=map_grasp_config(ctx), table_top_z=scenario.table.top_z)
+                                decoder=map_grasp_config(ctx), table_top_z=scenario.table.top_z,
+                                grasp_contact_map_model=_optional_model(ctx, "grasp_cmap"))
 
 
 def _build_heuristic(ctx, scenario, name):

@@ -17,6 +17,7 @@ from adadex_drake.hand.spec import HandSpec, shadow_hand_spec
 from adadex_drake.hand.state import STATE_DIM
 from adadex_drake.systems.cached_outcome import declare_error_output_port, declare_outcome_cache
 from adadex_drake.systems.contact_map_generator import ContactMapGenerator
+from adadex_drake.systems.grasp_contact_map import GraspContactMapSystem
 from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
 from adadex_drake.systems.object_frame import cloud_frame, cloud_to_C, object_cloud_arrays, state_from_C
 from adadex_drake.systems.point_cloud_utils import XYZ_RGB_FIELDS
@@ -161,7 +162,9 @@ class LearnedGraspProposer(Diagram):
 
     Without `decoder` (the paper's regression): the pose generator's grasp is the target. With a
     `MapGraspConfig`: the pose generator's grasps are coarse guesses, and `MapGraspDecoderSystem` reads
-    the grasp off the contact map's probabilities by IK (candidates ranked by the map).
+    the grasp off the contact map's probabilities by IK (candidates ranked by the map); with a
+    `grasp_contact_map_model` too, `GraspContactMapSystem` then predicts the map the chosen grasp will
+    leave (the exported contact_map.labels).
 
     Input ports:
       object.point_cloud: PointCloud (world frame).
@@ -169,18 +172,21 @@ class LearnedGraspProposer(Diagram):
       target_grasp: s0 (29), world frame, NaN when there is none (`proposal.error` says why).
       grasp_candidates: AbstractValue numpy (K, 29), world frame.
       contact_map.labels: AbstractValue numpy int64 (N,), the contact map (the unconditional prediction's
-        argmax; with the decoder, the chosen grasp's map), for display.
+        argmax; with the decoder, the chosen grasp's map: the grasp-conditioned model's prediction where
+        there is one, else the unconditional map's regions around its pads), for display.
       proposal.error: AbstractValue str: why there is no grasp ("" when there is one).
       proposal: AbstractValue `MapGraspProposal` (ranked candidates, sources, scores), only with the decoder.
     """
 
     def __init__(self, contact_map_model: torch.nn.Module, pose_model: torch.nn.Module, *,
                  num_candidates: int = 1, seed: int = 0, spec: HandSpec | None = None,
-                 decoder=None, table_top_z: float | None = None):
+                 decoder=None, table_top_z: float | None = None, grasp_contact_map_model=None):
         """
         Args:
           decoder: a `planning.map_grasp.MapGraspConfig`, or None (the regressed grasp).
           table_top_z: the table's height in W (m); needed with a decoder.
+          grasp_contact_map_model: a grasp-conditioned `ContactMapModel` (`train grasp_cmap`), or None;
+            used with a decoder only.
         """
         super().__init__()
         builder = DiagramBuilder()
@@ -209,7 +215,13 @@ class LearnedGraspProposer(Diagram):
                             self.decoder.get_coarse_grasps_input_port())
             builder.ExportOutput(self.decoder.get_target_output_port(), "target_grasp")
             builder.ExportOutput(self.decoder.get_candidates_output_port(), "grasp_candidates")
-            builder.ExportOutput(self.decoder.get_labels_output_port(), "contact_map.labels")
+            labels = self.decoder.get_labels_output_port()
+            if grasp_contact_map_model is not None:
+                touch = builder.AddNamedSystem("grasp_contact_map", GraspContactMapSystem(grasp_contact_map_model))
+                builder.ConnectInput("object.point_cloud", touch.get_point_cloud_input_port())
+                builder.Connect(self.decoder.get_target_output_port(), touch.get_grasp_input_port())
+                labels = touch.get_labels_output_port()
+            builder.ExportOutput(labels, "contact_map.labels")
             builder.ExportOutput(self.decoder.get_error_output_port(), "proposal.error")
             builder.ExportOutput(self.decoder.get_proposal_output_port(), "proposal")
         builder.BuildInto(self)
