@@ -23,7 +23,10 @@ both / in either), the share of M*'s pads (regions of >= 3 points) the map has a
 median distance (cm) between a pad's region centroid in the map and in M*, over the pads both have.
 
     python benchmarks/contact_map_quality.py data/diag_uc.zarr [--objects a,b] [--max-attempts 200] [--seed 0]
-        [--grasp-cmap runs/NAME/grasp_cmap/best]
+        [--grasp-cmap runs/NAME/grasp_cmap/best] [--plot maps.png]
+
+`--plot` draws the first few attempts' clouds (one per object) coloured by pad: the measured map, the
+geometry's and (with `--grasp-cmap`) the learned map at the measured grasp, the pads as crosses.
 
 Use a store of objects the contact-map model never trained on (another split, or `collect --objects` on
 your own meshes) for generalisation figures; docs/first_grasp.md quotes them.
@@ -100,6 +103,8 @@ def main(argv=None) -> int:
     p.add_argument("--weights", default=None, help="trained models folder (default: the shipped weights)")
     p.add_argument("--grasp-cmap", help="a grasp-conditioned contact map checkpoint (`train grasp_cmap`): adds "
                                         "its rows")
+    p.add_argument("--plot", help="PNG of the first attempts' maps (measured / geometry / learned)")
+    p.add_argument("--plot-attempts", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
 
@@ -141,6 +146,7 @@ def main(argv=None) -> int:
         names += ["learned | first hypothesis", "learned | measured grasp"]
     results = {n: [] for n in names}
     measured_fraction, skipped = [], 0
+    examples = []  # (object, xyz, pads at s*, {name: labels}) for --plot
     for i in chosen:
         shard = meta[i]["shard"]
         if shard not in p_WC:
@@ -179,6 +185,12 @@ def main(argv=None) -> int:
         if learned is not None:
             for name, g in (("learned | first hypothesis", grasps[0]), ("learned | measured grasp", s_star)):
                 results[name].append(compare(learned_map(learned, cloud, g), measured, xyz))
+        if args.plot and len(examples) < args.plot_attempts and meta[i]["object"] not in {e[0] for e in examples}:
+            pads = proposer.pad_positions(s_star)
+            maps = {"measured": measured, "geometry | measured grasp": geometry_map(xyz, pads, radius)}
+            if learned is not None:
+                maps["learned | measured grasp"] = learned_map(learned, cloud, s_star)
+            examples.append((meta[i]["object"], xyz, pads, maps))
     n = len(measured_fraction)
     print(f"{args.store}: {n} successful attempts of {len(set(objects[chosen]))} objects"
           + (f" ({skipped} skipped: no hypothesis could be built)" if skipped else "")
@@ -190,7 +202,37 @@ def main(argv=None) -> int:
         covered = [x["covered"] for x in r if np.isfinite(x["covered"])]
         print(f"{name:<32} {np.mean([x['fraction'] for x in r]):>16.3f} {np.mean([x['iou'] for x in r]):>6.3f} "
               f"{np.mean(covered):>13.2f} {(100 * np.median(errors)) if errors else float('nan'):>16.2f}")
+    if args.plot:
+        plot_examples(examples, args.plot)
+        print(f"wrote {args.plot}")
     return 0
+
+
+def plot_examples(examples: list, path: str) -> None:
+    """One row per attempt, one 3-D panel per map: the cloud coloured by pad id, the pads as black crosses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from adadex_drake.eval.episode import PAD_COLOURS
+
+    cols = max(len(e[3]) for e in examples)
+    fig = plt.figure(figsize=(4 * cols, 3.6 * len(examples)))
+    for r, (obj, xyz, pads, maps) in enumerate(examples):
+        for c, (name, labels) in enumerate(maps.items()):
+            ax = fig.add_subplot(len(examples), cols, r * cols + c + 1, projection="3d")
+            colours = np.array([PAD_COLOURS[int(k)] for k in labels])
+            touched = labels > 0
+            ax.scatter(*xyz[~touched].T, s=2, c=colours[~touched], alpha=0.25)
+            ax.scatter(*xyz[touched].T, s=9, c=colours[touched])
+            ax.scatter(*pads.T, marker="x", c="k", s=30)
+            ax.set_title(f"{obj}: {name}", fontsize=9)
+            ax.set_axis_off()
+            ax.set_box_aspect(np.ptp(np.vstack([xyz, pads]), axis=0) + 1e-3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
