@@ -84,11 +84,16 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     p_obj, p_vt, hand, state, cmap = _inputs(args.points, args.hand_points)
     cm, pg = ContactMapModel().eval(), GraspPoseGenerator().eval()
+    gcm = ContactMapModel(condition_on_grasp=True).eval()
     cl, ad, ic = GraspClassifier().eval(), GraspAdapter().eval(), ImageGraspClassifier().eval()
     if args.weights:
         from adadex_drake.models.pretrained import load_models
         m = load_models(None if args.weights == "shipped" else args.weights)
         cm, pg, cl, ad = m.contact_map.eval(), m.pose.eval(), m.classifier.eval(), m.adapter.eval()
+        if args.weights == "shipped":
+            from adadex_drake.models.checkpoints import load_checkpoint
+            from adadex_drake.models.pretrained import shipped_weights_dir
+            gcm = load_checkpoint(shipped_weights_dir() / "grasp_cmap.json", expected_kind="contact_map").eval()
     args.steps = args.steps or ad.config["num_inference_steps"]
     # The adapter's other conditioning input, when it has one: the failed commanded grasp.
     target = state if ad.config.get("condition_on_target") else None
@@ -101,6 +106,7 @@ def main(argv=None) -> int:
 
     cases = [
         ("contact map h_psi1", lambda: cm.predict(p_obj)),
+        ("grasp-conditioned contact map", lambda: gcm.predict(p_obj, state)),
         ("pose generator h'_psi2", lambda: pg(p_obj, cmap)),
         ("generation (cmap + pose)", lambda: pg(p_obj, cm.predict(p_obj)[1])),
         ("classifier f_theta", lambda: cl.predict_proba(p_vt, hand, state)),
@@ -110,7 +116,8 @@ def main(argv=None) -> int:
         ("refinement iteration (cls + adapter)", refine_iteration),
     ]
     params = {n: sum(p.numel() for p in m.parameters()) for n, m in
-              (("contact map", cm), ("pose", pg), ("classifier", cl), ("adapter", ad), ("image cls", ic))}
+              (("contact map", cm), ("grasp cmap", gcm), ("pose", pg), ("classifier", cl), ("adapter", ad),
+               ("image cls", ic))}
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), batch 1, {args.points} object points, "
           f"{args.hand_points} hand points, {args.runs} runs after {args.warmup} warm-up; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
