@@ -42,7 +42,7 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None,
     from adadex_drake.data.collector import shard_seed
     from adadex_drake.data.executor import AttemptExecutor, Unreachable
     from adadex_drake.hand.state import HandState
-    from adadex_drake.models.pretrained import load_models
+    from adadex_drake.models.pretrained import load_grasp_contact_map, load_models
     from adadex_drake.planning.contact_ik import ContactIKError
     from adadex_drake.planning.hand_kinematics import PadKinematics
     from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
@@ -69,7 +69,7 @@ def run_scene(object_name: str, placement: int, seed: int, weights: str | None,
     xyz_C = torch.from_numpy(cloud_to_C(xyz, p_WC).astype(np.float32))[None]
     with torch.no_grad():
         cloud_code = evaluator.encode_cloud(xyz_C)
-    map_model = _grasp_cmap(grasp_cmap) if grasp_cmap else None
+    map_model = load_grasp_contact_map(grasp_cmap) if grasp_cmap else None
     p_obj = torch.cat([xyz_C, torch.as_tensor(rgb, dtype=torch.float32)[None]], dim=-1)
     kin = PadKinematics()
 
@@ -131,16 +131,6 @@ def _vision_evaluator(weights: str | None):
     model = load_checkpoint(_checkpoint(folder, "diffuser_evaluator"), expected_kind=KINDS["diffuser_evaluator"],
                             num_points=NUM_OBJECT_POINTS)
     return model.eval()
-
-
-def _grasp_cmap(path: str):
-    """The grasp-conditioned contact map at `path` (checkpoint prefix or file)."""
-    from adadex_drake.data.schema import NUM_OBJECT_POINTS
-    from adadex_drake.models.checkpoints import load_checkpoint
-    model = load_checkpoint(path, expected_kind="contact_map", num_points=NUM_OBJECT_POINTS).eval()
-    if not getattr(model, "condition_on_grasp", False):
-        raise SystemExit(f"{path}: not a grasp-conditioned contact map (`train grasp_cmap`)")
-    return model
 
 
 def _task(args):

@@ -256,11 +256,12 @@ def main(argv=None) -> int:
     if args.predicted_touch:
         print("predict-then-choose (lifts; the first of K hypotheses whose PREDICTED touch has the thumb and >= n "
               "pads, else the first):")
-        from adadex_drake.data.schema import NUM_OBJECT_POINTS
-        from adadex_drake.models.checkpoints import load_checkpoint
-        model = load_checkpoint(args.predicted_touch, expected_kind="contact_map", num_points=NUM_OBJECT_POINTS).eval()
-        if not getattr(model, "condition_on_grasp", False):
-            p.error(f"{args.predicted_touch}: not a grasp-conditioned contact map (`train grasp_cmap`)")
+        from adadex_drake.models.checkpoints import CheckpointError
+        from adadex_drake.models.pretrained import load_grasp_contact_map
+        try:
+            model = load_grasp_contact_map(args.predicted_touch)
+        except CheckpointError as e:
+            p.error(str(e))
         for f in args.files:
             rows = scene_rows(f)
             for row in rows:

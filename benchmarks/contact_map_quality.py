@@ -72,18 +72,6 @@ def compare(labels: np.ndarray, measured: np.ndarray, xyz: np.ndarray) -> dict[s
             "errors": [float(np.linalg.norm(got[k] - want[k])) for k in shared]}
 
 
-def _grasp_cmap(path: str):
-    """The grasp-conditioned contact-map model at `path` (a checkpoint prefix, file or run folder)."""
-    from pathlib import Path
-
-    from adadex_drake.data.schema import NUM_OBJECT_POINTS
-    from adadex_drake.models.checkpoints import load_checkpoint
-    model = load_checkpoint(Path(path), expected_kind="contact_map", num_points=NUM_OBJECT_POINTS).eval()
-    if not getattr(model, "condition_on_grasp", False):
-        raise SystemExit(f"{path}: not a grasp-conditioned contact map (train one with `train grasp_cmap`)")
-    return model
-
-
 def learned_map(model, cloud: np.ndarray, grasp) -> np.ndarray:
     """(N,) arg-max pad ids of the grasp-conditioned model for a cloud (N, 6: xyz rgb, frame C) and a grasp
     (`HandState` in C)."""
@@ -113,7 +101,8 @@ def main(argv=None) -> int:
     from adadex_drake.config.scenario import load_scenario
     from adadex_drake.data.store import AttemptStore
     from adadex_drake.hand.state import HandState
-    from adadex_drake.models.pretrained import load_models
+    from adadex_drake.models.checkpoints import CheckpointError
+    from adadex_drake.models.pretrained import load_grasp_contact_map, load_models
     from adadex_drake.planning.heuristic_proposer import GraspProposalError
     from adadex_drake.planning.map_grasp import MapGraspProposer
     from adadex_drake.systems.contact_map_generator import ContactMapGenerator
@@ -135,7 +124,10 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     chosen = np.sort(rng.choice(chosen, size=min(args.max_attempts, len(chosen)), replace=False))
     generator = ContactMapGenerator(load_models(args.weights, names=("cmap",)).contact_map)
-    learned = _grasp_cmap(args.grasp_cmap) if args.grasp_cmap else None
+    try:
+        learned = load_grasp_contact_map(args.grasp_cmap) if args.grasp_cmap else None
+    except CheckpointError as e:
+        p.error(str(e))
     scenario = load_scenario()
     top_z_W, mapping_radius = scenario.table.top_z, scenario.tactile.mapping_radius
     p_WC = {}  # shard -> record frame origin in W

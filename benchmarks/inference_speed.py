@@ -91,9 +91,8 @@ def main(argv=None) -> int:
         m = load_models(None if args.weights == "shipped" else args.weights)
         cm, pg, cl, ad = m.contact_map.eval(), m.pose.eval(), m.classifier.eval(), m.adapter.eval()
         if args.weights == "shipped":
-            from adadex_drake.models.checkpoints import load_checkpoint
-            from adadex_drake.models.pretrained import shipped_weights_dir
-            gcm = load_checkpoint(shipped_weights_dir() / "grasp_cmap.json", expected_kind="contact_map").eval()
+            from adadex_drake.models.pretrained import load_grasp_contact_map
+            gcm = load_grasp_contact_map()
     args.steps = args.steps or ad.config["num_inference_steps"]
     # The adapter's other conditioning input, when it has one: the failed commanded grasp.
     target = state if ad.config.get("condition_on_target") else None

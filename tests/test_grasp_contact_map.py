@@ -8,7 +8,7 @@ import trimesh
 from pydrake.systems.framework import DiagramBuilder
 
 from adadex_drake.models.contact_map import ContactMapModel
-from adadex_drake.models.pretrained import load_models
+from adadex_drake.models.pretrained import load_grasp_contact_map, load_models
 from adadex_drake.objects import get_object
 from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
 from adadex_drake.planning.map_grasp import MapGraspConfig
@@ -53,7 +53,7 @@ def test_the_system_predicts_the_touch_of_the_grasp_in_the_cloud_frame(scene):
     centroid), the shipped model labels a thumb-opposition grasp's thumb and a finger on the box, and a
     missing grasp gives an unlabelled map with the reason."""
     pts, grasp = scene
-    model = _grasp_cmap_model()
+    model = load_grasp_contact_map()
     system = GraspContactMapSystem(model)
     diagram = _diagram(system)
     cloud = numpy_to_point_cloud(pts)
@@ -83,19 +83,11 @@ def test_the_system_predicts_the_touch_of_the_grasp_in_the_cloud_frame(scene):
         GraspContactMapSystem(ContactMapModel())
 
 
-def _grasp_cmap_model():
-    from adadex_drake.data.schema import NUM_OBJECT_POINTS
-    from adadex_drake.models.checkpoints import load_checkpoint
-    from adadex_drake.models.pretrained import shipped_weights_dir
-    return load_checkpoint(shipped_weights_dir() / "grasp_cmap.json", expected_kind="contact_map",
-                           num_points=NUM_OBJECT_POINTS)
-
-
 def test_the_learned_proposer_exports_the_chosen_grasps_predicted_map(scene, shipped):
     """With the grasp-conditioned model the proposer's contact_map.labels is that model's map at the chosen
     grasp (target_grasp); the grasp itself is the decoder's, with or without it."""
     pts, _ = scene
-    gcm = _grasp_cmap_model()
+    gcm = load_grasp_contact_map()
     cfg = MapGraspConfig()
     outputs = []
     for extra in (None, gcm):

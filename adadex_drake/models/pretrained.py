@@ -75,3 +75,18 @@ def export_weights(run_dir, out_dir=None, *, names=("cmap", "pose", "classifier"
                                                                       "exported_from": str(run_dir / name)},
                                        metrics=meta.get("metrics", {})))
     return written
+
+
+def load_grasp_contact_map(path=None):
+    """The grasp-conditioned contact map (`train grasp_cmap`) at `path` (a checkpoint file or prefix, a run
+    folder or a weights folder; default: the shipped one), in eval mode. CheckpointError when it is missing
+    or is not grasp-conditioned."""
+    path = Path(path) if path else shipped_weights_dir()
+    if path.is_dir():
+        path = _checkpoint(path, "grasp_cmap")
+    model = load_checkpoint(path, expected_kind=KINDS["grasp_cmap"], num_points=NUM_OBJECT_POINTS)
+    if not getattr(model, "condition_on_grasp", False):
+        raise CheckpointError(f"{path}: not a grasp-conditioned contact map (train one with "
+                              "`python -m adadex_drake.train grasp_cmap`)")
+    return model.eval()
+
