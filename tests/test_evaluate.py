@@ -271,7 +271,7 @@ def test_every_method_is_registered_with_its_name():
              "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
              "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check",
              "adadexgrasp-look-again", "adadexgrasp-look-again-correct", "adadexgrasp-carry-check",
-             "adadexgrasp-topple-check"}
+             "adadexgrasp-topple-check", "adadexgrasp-switch-check"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -344,6 +344,12 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     config = build_method("adadexgrasp-topple-check", ctx, own).refinement.config
     assert config.lift_check_hold and config.lift_check_regrasp == "look_correct" and config.propose_when_turned_over
     assert own.sequencer.regain_rest_height and not scenario.sequencer.regain_rest_height
+    # The switch check is the topple check with the switch after two rejections, its source the first grasp's order.
+    own = copy.deepcopy(scenario)
+    refinement = build_method("adadexgrasp-switch-check", ctx, own).refinement
+    assert refinement.config.switch_after_rejections == 2 and refinement.config.propose_when_turned_over
+    assert refinement.hypotheses is not None and own.sequencer.regain_rest_height
+    assert build_method("adadexgrasp-topple-check", ctx, copy.deepcopy(scenario)).refinement.hypotheses is None
 
 
 # ---- baselines ----------------------------------------------------------------------------------------

@@ -379,6 +379,13 @@ def test_the_switch_corrector_proposes_the_next_hypothesis_within_the_palms_turn
                                    grasps[(i + 1) % len(grasps)].p)
     with pytest.raises(ValueError, match="max_turn_deg"):
         NextHypothesisCorrector(max_turn_deg=0.0)
+    # The switch's source (RefinementConfig.switch_after_rejections): the n-th of the same grasps, None past
+    # the last or for a cloud with none.
+    for n in (0, 1, len(grasps) - 1):
+        np.testing.assert_allclose(anywhere.nth_hypothesis(xyz_C, n).p, grasps[n].p)
+    assert anywhere.nth_hypothesis(xyz_C, len(grasps)) is None and anywhere.nth_hypothesis(xyz_C[:8], 0) is None
+    with pytest.raises(ValueError, match="n must be >= 0"):
+        anywhere.nth_hypothesis(xyz_C, -1)
 
 
 def test_adapt_then_switch_corrects_locally_first_then_moves_to_the_next_hypothesis(scene):

@@ -657,18 +657,18 @@ FAST_SEQUENCER = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_ti
 
 
 def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, moved: tuple | None = None,
-                  pads_lost: tuple | None = None, sequencer: SequencerConfig = FAST_SEQUENCER):
+                  pads_lost: tuple | None = None, sequencer: SequencerConfig = FAST_SEQUENCER, hypotheses=None):
     """GraspRefinement <-> GraspSequencer (IK planning against a box cloud), without physics: the measured
     state is held at the start pose (the sequencer reads it only to start) and the touch is `touch`'s (two
     pads pressing); the heuristic proposer's grasp on the cloud is the target. `moved` (t, f): from time t
     the object's cloud is f(xyz, rgb) -> (xyz, rgb), as after a drop. `pads_lost` (t0, t1): no pad presses
-    from t0 to t1. `sequencer`: the sequencer's settings. Returns (sequencer status, refinement
-    log, commanded hand state at t_end, first target)."""
+    from t0 to t1. `sequencer`: the sequencer's settings; `hypotheses`: the refinement's HypothesisSource.
+    Returns (sequencer status, refinement log, commanded hand state at t_end, first target)."""
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
     builder = DiagramBuilder()
     seq = builder.AddSystem(GraspSequencer(table_top_z=0.0, config=sequencer))
-    ref = builder.AddSystem(GraspRefinement(judge, corrector, config, mapping_radius=RADIUS))
+    ref = builder.AddSystem(GraspRefinement(judge, corrector, config, mapping_radius=RADIUS, hypotheses=hypotheses))
     proposer = builder.AddSystem(HeuristicGraspProposerSystem(table_top_z=0.0))
     builder.Connect(proposer.get_target_output_port(), seq.get_target_input_port())
     cloud_in = builder.ExportInput(seq.get_point_cloud_input_port(), "object.point_cloud")
@@ -874,6 +874,80 @@ def test_no_cloud_after_a_drop_fails_the_regrasp_with_its_reason():
     assert status.mode == Mode.FAILED and "re-grasp planning after the drop" in status.failure, status.failure
     assert [e["action"] for e in log][-2:] == ["look_again", "propose"]  # no frame to place a correction in
     assert log[-1]["reason"] == "no cloud after the drop"
+
+
+class SteppedHypotheses:
+    """A `HypothesisSource`: hypothesis n is the heuristic's grasp on the cloud (C) raised by n * `step`; records
+    each call's n and cloud centroid (C, so ~0)."""
+
+    def __init__(self, step=0.003, count=10):
+        self.step, self.count, self.calls = step, count, []
+
+    def nth_hypothesis(self, xyz_C, n):
+        self.calls.append((n, np.asarray(xyz_C).mean(axis=0)))
+        if n >= self.count:
+            return None
+        g = HeuristicGraspProposer(table_top_z=float(np.min(xyz_C[:, 2]))).propose(xyz_C)
+        return HandState(g.p + [0.0, 0.0, n * self.step], g.q, g.j)
+
+
+def _switch_config(**kw):
+    return RefinementConfig(lift_check=True, lift_check_regrasp="look_correct", switch_after_rejections=2, **kw)
+
+
+def test_two_rejections_switch_to_the_next_hypothesis_lifted_for_the_pads_to_judge():
+    judge, corrector, source = RecordingJudge(0.1), ShiftCorrector(step=(0.0, 0.0, 0.004)), SteppedHypotheses()
+    status, log, _, target = run_real_loop(judge, corrector, _switch_config(), 4.0, hypotheses=source)
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    # y 0.1: the adapter's correction, then (the second rejection) hypothesis 1, lifted whatever y says.
+    assert [e["action"] for e in log] == ["regrasp", "regrasp", "lift"], log
+    assert log[1]["hypothesis"] == 1 and "rejection 2" in log[1]["reason"]
+    assert "contact hypothesis 1: lifted for the pads to judge" in log[2]["reason"]
+    assert len(corrector.calls) == 1 and [n for n, _ in source.calls] == [1] and len(judge.calls) == 3
+    np.testing.assert_allclose(source.calls[0][1], 0.0, atol=1e-9)  # the hypotheses are asked in frame C
+    stages = [name for name, _ in status.timeline]
+    assert "reobserve" not in stages and stages[-3:] == ["lift", "hold", "done"] and status.regrasps == 2
+    # Hypothesis 1 on the cloud latched at rest (as the corrections are planned): the heuristic's grasp, one step up.
+    np.testing.assert_allclose(status.target.p, target.p + [0.0, 0.0, source.step], atol=1e-6)
+
+
+def test_after_the_switch_a_drop_looks_again_and_takes_the_next_hypothesis_until_k_runs_out():
+    judge, source = RecordingJudge(0.1), SteppedHypotheses()
+    config = _switch_config(lift_check_min_pads=3, max_iterations=4)  # the touch has 2 pads: every lift drops
+    offset = np.array([0.02, 0.01, 0.0])  # the cloud the looks see (moved after the one latched at rest)
+    status, log, _, target = run_real_loop(judge, ShiftCorrector(), config, 12.0, hypotheses=source,
+                                           moved=(0.05, lambda xyz, rgb: (xyz + offset, rgb)))
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    looks = [e for e in log if e.get("check") == "look"]
+    assert [e["hypothesis"] for e in looks] == [2, 3] and [n for n, _ in source.calls] == [1, 2, 3]
+    lifts = [e for e in log if e.get("check") is None and e["action"] == "lift"]
+    assert len(lifts) == 3 and all("contact hypothesis" in e["reason"] for e in lifts)
+    # k: the correction, then three switches = K; the last hypothesis's lift goes on whatever the pads feel.
+    assert status.regrasps == 4 and [name for name, _ in status.timeline][-3:] == ["lift", "hold", "done"]
+    xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
+    moved = point_cloud_to_numpy(numpy_to_point_cloud(xyz + offset, rgb))[0]
+    expected = HeuristicGraspProposer(table_top_z=0.0).propose(moved).p + [0.0, 0.0, 3 * source.step]
+    np.testing.assert_allclose(status.target.p, expected, atol=1e-6)  # hypothesis 3 where the look saw the object
+    # No further hypothesis: at the pre-lift moment the adapter's correction, after a drop the proposer's grasp.
+    _, log, _, _ = run_real_loop(RecordingJudge(0.1), ShiftCorrector(), _switch_config(max_iterations=3), 4.0,
+                                 hypotheses=SteppedHypotheses(count=1))
+    assert [e["action"] for e in log] == ["regrasp"] * 3 + ["lift"] and log[1]["no_hypothesis"] == 1
+    _, log, _, _ = run_real_loop(RecordingJudge([0.1, 0.1, 0.9]), ShiftCorrector(), _switch_config(
+        lift_check_min_pads=3, max_iterations=3), 8.0, hypotheses=SteppedHypotheses(count=2))
+    look = [e for e in log if e.get("check") == "look"]
+    assert look[0]["action"] == "propose" and "no contact hypothesis 2" in look[0]["reason"], look
+
+
+def test_the_switch_needs_a_look_and_a_hypothesis_source():
+    with pytest.raises(ValueError, match="needs a look again"):
+        RefinementConfig(switch_after_rejections=2, lift_check=True)
+    with pytest.raises(ValueError, match="switch_after_rejections must be >= 0"):
+        RefinementConfig(switch_after_rejections=-1)
+    with pytest.raises(ValueError, match="needs a HypothesisSource"):
+        GraspRefinement(RecordingJudge(), ShiftCorrector(), _switch_config(), mapping_radius=RADIUS)
+    # Off (the default), a rejected grasp is corrected to the end: the paper's loop.
+    _, log, _, _ = run_real_loop(RecordingJudge(0.1), ShiftCorrector(), RefinementConfig(max_iterations=3), 4.0)
+    assert [e["action"] for e in log] == ["regrasp"] * 3 + ["lift"]
 
 
 def test_prelift_entry_and_config():

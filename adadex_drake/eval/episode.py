@@ -218,7 +218,8 @@ def first_grasp_extras(proposer, root_context) -> dict:
 def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
     """The closed loop's record: y_k per iteration, the corrections, how many were made, the lift checks
     (time, pads pressing, action; ``RefinementConfig.lift_check``), the decisions after each look again (time,
-    action, the cloud's height change where it was measured) and the errors of its judge and corrector
+    action, the cloud's height change where it was measured, the contact hypothesis re-grasped once the loop
+    switched, ``RefinementConfig.switch_after_rejections``) and the errors of its judge and corrector
     (`GraspRefinement`'s refinement.errors: component, iteration, time, error)."""
     ref = pipeline.refinement
     if ref is None:
@@ -227,8 +228,8 @@ def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
     log = ref.get_log_output_port().Eval(rctx)
     checks = [{"time": e["time"], "stage": e["stage"], "pads_pressing": e["pads_pressing"], "action": e["action"]}
               for e in log if e.get("check") == "lift"]
-    looks = [{"time": e["time"], "action": e["action"], "height_change": e.get("height_change")}
-             for e in log if e.get("check") == "look"]
+    looks = [{"time": e["time"], "action": e["action"], "height_change": e.get("height_change"),
+              "hypothesis": e.get("hypothesis")} for e in log if e.get("check") == "look"]
     return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]), "lift_checks": checks, "looks": looks,
             "probabilities": [float(p) for p in ref.get_probabilities_output_port().Eval(rctx)],
             "corrections": [list(map(float, c)) for c in ref.get_corrections_output_port().Eval(rctx)],

@@ -262,8 +262,13 @@ def _build_no_adaptation(ctx, scenario, name, decoded=True):
 
 def _refinement(scenario, ctx, judge, corrector, **loop):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
-    return GraspRefinement(judge, corrector, _refinement_config(ctx, **loop),
-                           mapping_radius=scenario.tactile.mapping_radius)
+    config = _refinement_config(ctx, **loop)
+    hypotheses = None
+    if config.switch_after_rejections:  # the contact hypotheses of the first grasp's own order
+        from adadex_drake.planning.next_hypothesis import NextHypothesisCorrector
+        hypotheses = NextHypothesisCorrector(map_grasp_config(ctx))
+    return GraspRefinement(judge, corrector, config, mapping_radius=scenario.tactile.mapping_radius,
+                           hypotheses=hypotheses)
 
 
 def _build_adadexgrasp(ctx, scenario, name, ablation=None, decoded=True, switch=False, sequencer=None, **loop):
@@ -439,6 +444,14 @@ def _registry() -> dict[str, MethodSpec]:
                    "much as the object now rests lower (SequencerConfig.regain_rest_height)",
                    _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
                               lift_check_hold=True, propose_when_turned_over=True,
+                              sequencer={"regain_rest_height": True}),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-switch-check", "as adadexgrasp-topple-check; after the classifier's second "
+                   "predicted failure the hand looks again and re-grasps at the next contact hypothesis on the "
+                   "cloud seen then, each later grasp lifted for the pads to judge and a drop answered by the "
+                   "hypothesis after it (RefinementConfig.switch_after_rejections)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
+                              lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
                               sequencer={"regain_rest_height": True}),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "

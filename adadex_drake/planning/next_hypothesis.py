@@ -52,6 +52,29 @@ class NextHypothesisCorrector:
                 continue
         return grasps
 
+    def nth_hypothesis(self, xyz_C: np.ndarray, n: int) -> HandState | None:
+        """The `n`-th (0: the first) reachable hypothesis's grasp in the deployed order for an object cloud
+        (N, 3) in C, solving only as many IKs as it needs; None when the cloud has fewer than n + 1 reachable
+        ones (or none at all). `systems.grasp_refinement.HypothesisSource`."""
+        if n < 0:
+            raise ValueError(f"NextHypothesisCorrector.nth_hypothesis: n must be >= 0, got {n}")
+        xyz = np.asarray(xyz_C, dtype=float)[:, :3]
+        proposer = MapGraspProposer(table_top_z=float(xyz[:, 2].min()), config=self.config)
+        try:
+            ordered = proposer.ordered_hypotheses(xyz)
+        except GraspProposalError:
+            return None
+        found = -1
+        for h in ordered:
+            try:
+                g = proposer.hypotheses.solve(h)
+            except GraspProposalError:
+                continue
+            found += 1
+            if found == n:
+                return g
+        return None
+
     def propose(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState,
                 target_C: HandState, *, iteration: int = 0) -> HandState:
         """The first hypothesis after the one whose palm pose is nearest `target_C`'s (in order, wrapping

@@ -24,6 +24,15 @@ the pre-lift touch, placed in the new cloud's frame C. Either counts in k. With 
 "look_correct" proposes instead when the new cloud is lower than the old one by more than
 ``turned_over_height_change`` (the drop turned the object over: a bottle lying on its side).
 
+With ``switch_after_rejections`` = n (needs a look-again ``lift_check_regrasp`` and a `HypothesisSource`)
+the loop stops correcting a grasp the classifier has rejected n times: it re-grasps at the next contact
+hypothesis of the deployed order (the first grasp is hypothesis 0) on the cloud latched at rest, as the
+corrections are planned. From then on the pads judge: each hypothesis is lifted whatever the classifier
+says (y is still logged), and a drop the lift check sees looks again and takes the hypothesis after it on
+the cloud seen then. On the real meshes the classifier rejects the adapter's corrections of a failing grasp
+as it rejects the grasp (y ~0.1, five times), while another hypothesis lifts most such scenes and the pads
+see a dropped one (`docs/closed_loop.md`). Every switch counts in k.
+
 With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
 the commanded grasp of the highest y_i and lifts that (a correction that made the grasp worse in the
@@ -71,7 +80,8 @@ from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs, as_
 from adadex_drake.systems.grasp_sequencer import Decision, Mode, SequencerStatus
 from adadex_drake.systems.object_frame import cloud_frame, state_from_C, state_to_C
 
-__all__ = ["Corrector", "GraspRefinement", "Judge", "RefinementConfig", "RefinementMemory", "prelift_entry"]
+__all__ = ["Corrector", "GraspRefinement", "HypothesisSource", "Judge", "RefinementConfig", "RefinementMemory",
+           "prelift_entry"]
 
 
 @runtime_checkable
@@ -80,6 +90,15 @@ class Judge(Protocol):
 
     def probability(self, p_vt_C: np.ndarray, hand_cloud_C: np.ndarray, state_C: HandState) -> float:
         """P_vt (N, 13) float32, hand cloud (M, 4) float32, measured state -> P(success) in [0, 1]."""
+        ...
+
+
+@runtime_checkable
+class HypothesisSource(Protocol):
+    """The contact hypotheses of the deployed order on an object cloud, frame C."""
+
+    def nth_hypothesis(self, xyz_C: np.ndarray, n: int) -> "HandState | None":
+        """Cloud (N, 3) in C, n >= 0 -> the n-th reachable hypothesis's grasp (C), or None if there is none."""
         ...
 
 
@@ -134,6 +153,10 @@ class RefinementConfig:
     propose_when_turned_over: bool = False
     turned_over_height_change: float = 0.25
     turned_over_min_height_change: float = 0.02
+    # After this many predicted failures (y <= tau) in an episode, look again and re-grasp at the next contact
+    # hypothesis on the cloud seen then; every later grasp is lifted for the pads to judge, and a drop takes
+    # the hypothesis after it (see the module docstring). 0: off (the classifier and the corrector to the end).
+    switch_after_rejections: int = 0
 
     def __post_init__(self):
         self.validate()
@@ -162,6 +185,12 @@ class RefinementConfig:
         if not 0.0 < self.turned_over_height_change < 1.0:
             raise ValueError(f"RefinementConfig.turned_over_height_change must lie in (0, 1), got "
                              f"{self.turned_over_height_change}")
+        if self.switch_after_rejections < 0:
+            raise ValueError(f"RefinementConfig.switch_after_rejections must be >= 0, got "
+                             f"{self.switch_after_rejections}")
+        if self.switch_after_rejections and self.lift_check_regrasp == "correct":
+            raise ValueError("RefinementConfig.switch_after_rejections needs a look again: set lift_check and "
+                             "lift_check_regrasp 'look_correct' or 'look_propose'")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -182,6 +211,9 @@ class RefinementMemory:
     grasps_W: list = field(default_factory=list)  # (29,) commanded grasp (world) of each judged grasp
     returned: bool = False  # the final re-grasp back to the best-judged grasp was commanded
     cloud: tuple | None = None  # latched (xyz_W (N, 3), rgb (N, 3))
+    rejections: int = 0  # judgements with y <= tau so far
+    switching: bool = False  # switch_after_rejections reached: hypotheses judged by the pads from now on
+    hypothesis: int = 0  # the contact hypothesis of the grasp at hand, once switching (0: the first grasp)
     errors: list = field(default_factory=list)  # one dict per failed step: component, iteration, time, error
 
     def __deepcopy__(self, memo):
@@ -311,12 +343,13 @@ class GraspRefinement(VisuoTactileInputs):
         y NaN and pads_pressing (action "regrasp", or "look_again"); the decision after a look logs check
         "look" (action "regrasp" or "propose").
       refinement.errors: AbstractValue list of dicts, one per failure of a part of the loop: component
-        ("judge", "corrector", or "cloud" when no cloud could be latched at rest or after a drop), iteration
+        ("judge", "corrector", "hypotheses" (the switch's source), or "cloud" when no cloud could be latched
+        at rest or after a drop), iteration
         k, time (s), error text. The episode copies them into the trial record: an error is never only a "lift".
     """
 
     def __init__(self, classifier, adapter, config: RefinementConfig | None = None, *,
-                 mapping_radius: float = TactileConfig().mapping_radius):
+                 mapping_radius: float = TactileConfig().mapping_radius, hypotheses: HypothesisSource | None = None):
         """
         Args:
           classifier: a `Judge`, or a `GraspClassifier` (wrapped in `ClassifierJudge`).
@@ -324,10 +357,16 @@ class GraspRefinement(VisuoTactileInputs):
             correction_target).
           config: thresholds and rate (default `RefinementConfig()`), validated here.
           mapping_radius: m, P_vt's mapping radius: the scenario's ``tactile.mapping_radius`` (the data's).
+          hypotheses: a `HypothesisSource` (e.g. `planning.next_hypothesis.NextHypothesisCorrector` with the
+            proposer's `MapGraspConfig`); needed by ``switch_after_rejections``.
         """
         super().__init__(mapping_radius)
         self.config = config or RefinementConfig()
         self.config.validate()
+        if self.config.switch_after_rejections and not isinstance(hypotheses, HypothesisSource):
+            raise ValueError("GraspRefinement: switch_after_rejections needs a HypothesisSource (hypotheses=), got "
+                             f"{type(hypotheses).__name__}")
+        self.hypotheses = hypotheses
         self.judge = as_judge(classifier)
         self.corrector = as_corrector(adapter, seed=self.config.seed,
                                       correction_target=self.config.correction_target)
@@ -438,8 +477,12 @@ class GraspRefinement(VisuoTactileInputs):
             return lift(f"back at the best-judged grasp (predicted success now {y:.3f})")
         commanded_W = status.target if status.target is not None else state_from_C(obs.state, obs.p_WC)
         memory.grasps_W.append(commanded_W.to_vector())
+        if memory.switching:
+            return lift(f"contact hypothesis {memory.hypothesis}: lifted for the pads to judge (predicted success "
+                        f"{y:.3f})")
         if y > cfg.tau:
             return lift(f"predicted success {y:.3f} > tau {cfg.tau}")
+        memory.rejections += 1
         if k >= cfg.max_iterations:
             best = int(np.argmax(memory.probabilities))
             if cfg.final_grasp == "best" and memory.probabilities[best] > y:
@@ -449,6 +492,11 @@ class GraspRefinement(VisuoTactileInputs):
                              f"(y {memory.probabilities[best]:.3f})", new_target_W=memory.grasps_W[best].copy())
                 return _decision_vector(Decision.REGRASP, memory.grasps_W[best])
             return lift(f"predicted success {y:.3f} <= tau {cfg.tau} after K = {cfg.max_iterations} corrections")
+        if cfg.switch_after_rejections and memory.rejections >= cfg.switch_after_rejections:
+            switched = self._switch(memory, entry, cloud[0], f"predicted success {y:.3f} <= tau {cfg.tau}, "
+                                    f"rejection {memory.rejections}: contact hypothesis {memory.hypothesis + 1}")
+            if switched is not None:
+                return switched  # else (no further hypothesis, or its source failed) the correction
         return self._correct(memory, entry, obs, commanded_W, f"predicted success {y:.3f} <= tau {cfg.tau}", lift)
 
     def _correct(self, memory: RefinementMemory, entry: dict, obs, commanded_W: HandState, reason: str,
@@ -512,6 +560,13 @@ class GraspRefinement(VisuoTactileInputs):
             return _decision_vector(Decision.PROPOSE)
         fallback = _lifting(memory, entry, Decision.PROPOSE, action="propose")
         cfg = self.config
+        if memory.switching:
+            switched = self._switch(memory, entry, memory.cloud[0],
+                                    f"looked again: contact hypothesis {memory.hypothesis + 1} on the new cloud")
+            if switched is not None:
+                return switched
+            memory.iteration = k + 1
+            return fallback(f"no contact hypothesis {memory.hypothesis + 1} on the new cloud: the proposer's grasp")
         if cfg.lift_check_regrasp == "look_propose":
             memory.iteration = k + 1
             return fallback("looked again after the drop: the proposer's grasp on the new cloud")
@@ -529,3 +584,26 @@ class GraspRefinement(VisuoTactileInputs):
                                  p_WC_new=cloud_frame(memory.cloud[0]))
         memory.iteration = k + 1  # also when the corrector failed and the proposer's grasp is taken
         return decision
+
+    def _switch(self, memory: RefinementMemory, entry: dict, xyz_W: np.ndarray, reason: str) -> np.ndarray | None:
+        """REGRASP at the next contact hypothesis on the object cloud `xyz_W` (N, 3), in its frame C, and from
+        now on switching (counts in k); None when there is none, or the source failed (recorded in
+        ``memory.errors``, component "hypotheses")."""
+        n = memory.hypothesis + 1
+        xyz_W = np.asarray(xyz_W, dtype=float)
+        try:
+            p_WC = cloud_frame(xyz_W)
+            grasp_C = self.hypotheses.nth_hypothesis(xyz_W - p_WC, n)
+        except Exception as e:  # recorded; the caller falls back
+            memory.errors.append(_error_entry("hypotheses", memory.iteration, entry["time"],
+                                              f"{type(e).__name__}: {e}"))
+            entry["error"] = f"hypotheses: {type(e).__name__}: {e}"
+            return None
+        if grasp_C is None:
+            entry["no_hypothesis"] = n
+            return None
+        memory.switching, memory.hypothesis = True, n
+        memory.iteration += 1
+        new_W = state_from_C(_as_state(grasp_C), p_WC).to_vector()
+        entry.update(action="regrasp", reason=reason, new_target_W=new_W, hypothesis=n)
+        return _decision_vector(Decision.REGRASP, new_W)
