@@ -447,9 +447,9 @@ def _registry() -> dict[str, MethodSpec]:
                               sequencer={"regain_rest_height": True}),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-switch-check", "as adadexgrasp-topple-check; after the classifier's second "
-                   "predicted failure the hand looks again and re-grasps at the next contact hypothesis on the "
-                   "cloud seen then, each later grasp lifted for the pads to judge and a drop answered by the "
-                   "hypothesis after it (RefinementConfig.switch_after_rejections)",
+                   "predicted failure the re-grasp is the next contact hypothesis of the first grasp's order, "
+                   "each later grasp is lifted for the pads to judge, and a drop is looked at again and answered "
+                   "by the hypothesis after it (RefinementConfig.switch_after_rejections)",
                    _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
                               lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
                               sequencer={"regain_rest_height": True}),
