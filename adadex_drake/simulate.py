@@ -131,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     for look in result.extras.get("looks", []):  # after a lift check's look again: the re-grasp decided
         change = "" if look["height_change"] is None else f", the cloud's height {look['height_change']:+.0%}"
         print(f"looked again at {look['time']:.2f} s{change} -> {look['action']}")
+    for switch in result.extras.get("switches", []):  # RefinementConfig.switch_after_rejections
+        print(f"switched at {switch['time']:.2f} s: {switch['reason']}")
     if result.extras.get("lift_extension"):
         print(f"lifts after the look {100 * result.extras['lift_extension']:.1f} cm farther (the object rests lower)")
     for err in result.extras.get("refinement_errors", []):  # the loop lifted instead: say why, loudly

@@ -219,7 +219,8 @@ def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
     """The closed loop's record: y_k per iteration, the corrections, how many were made, the lift checks
     (time, pads pressing, action; ``RefinementConfig.lift_check``), the decisions after each look again (time,
     action, the cloud's height change where it was measured, the contact hypothesis re-grasped once the loop
-    switched, ``RefinementConfig.switch_after_rejections``) and the errors of its judge and corrector
+    switched, ``RefinementConfig.switch_after_rejections``), every switch to a contact hypothesis (time,
+    hypothesis, reason) and the errors of its judge and corrector
     (`GraspRefinement`'s refinement.errors: component, iteration, time, error)."""
     ref = pipeline.refinement
     if ref is None:
@@ -230,7 +231,10 @@ def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
               for e in log if e.get("check") == "lift"]
     looks = [{"time": e["time"], "action": e["action"], "height_change": e.get("height_change"),
               "hypothesis": e.get("hypothesis")} for e in log if e.get("check") == "look"]
+    switches = [{"time": e["time"], "hypothesis": e["hypothesis"], "reason": e["reason"]}
+                for e in log if e.get("hypothesis") is not None]
     return {"iterations": int(ref.get_iteration_output_port().Eval(rctx)[0]), "lift_checks": checks, "looks": looks,
+            "switches": switches,
             "probabilities": [float(p) for p in ref.get_probabilities_output_port().Eval(rctx)],
             "corrections": [list(map(float, c)) for c in ref.get_corrections_output_port().Eval(rctx)],
             "refinement_errors": list(ref.get_errors_output_port().Eval(rctx))}
