@@ -12,7 +12,7 @@ from adadex_drake.hand.state import HandState
 from adadex_drake.objects import get_object
 from adadex_drake.planning.cloud_sdf import CloudSDF
 from adadex_drake.planning.contact_ik import ContactIK, ContactIKError
-from adadex_drake.planning.heuristic_proposer import HeuristicGraspProposer
+from adadex_drake.planning.heuristic_proposer import HeuristicConfig, HeuristicGraspProposer, grasp_centre
 from adadex_drake.planning.map_decoder import ContactMapDecoder, MapDecoderConfig, map_around_grasp
 from adadex_drake.planning.map_grasp import MapGraspConfig, MapGraspProposer
 from adadex_drake.systems.map_grasp_decoder import MapGraspDecoderSystem
@@ -422,3 +422,37 @@ def test_mirrored_first_swaps_each_direction_with_its_mirror(scene):
                 .ordered_hypotheses(pts)]
     assert sorted(default) == sorted(mirrored) and default != mirrored
     assert mirrored[0] == default[1] and mirrored[1] == default[0] and mirrored[0].endswith("mirrored")
+
+
+def test_the_column_volume_centre_moves_a_tools_grasp_line_towards_its_mass_centre():
+    """A hammer-like tool's seen surface is mostly handle: its cloud's mean lies ~1.5 cm from the mass centre
+    towards the handle; the height map's centroid is within a few mm of it, and the hypotheses' grasp line
+    goes through it. A symmetric box keeps its centre."""
+    mesh = get_object("tool_03").mesh
+    com = mesh.center_mass - [0.0, 0.0, mesh.bounds[0, 2]]
+    samples, faces = trimesh.sample.sample_surface_even(mesh, 4000, seed=0)
+    pts = samples[mesh.face_normals[faces][:, 2] > -0.3] - [0.0, 0.0, mesh.bounds[0, 2]]  # the cameras' side
+    mean = grasp_centre(pts, TABLE_Z)
+    column = grasp_centre(pts, TABLE_Z, "column volume")
+    assert np.linalg.norm(mean[:2] - com[:2]) > 0.01
+    assert np.linalg.norm(column[:2] - com[:2]) < 0.007
+    assert column[2] == pytest.approx(mean[2])
+    box = _resting_cloud("box_01")
+    np.testing.assert_allclose(grasp_centre(box, TABLE_Z, "column volume")[:2], box.mean(axis=0)[:2], atol=2e-3)
+
+    def line_offset(proposer):  # the middle-thumb line's closest approach to the mass centre, in xy
+        h = proposer.hypotheses(pts)[0]
+        p, q = np.asarray(h.targets[2])[:2], np.asarray(h.targets[5])[:2]
+        d = (q - p) / np.linalg.norm(q - p)
+        r = com[:2] - p
+        return float(np.linalg.norm(r - (r @ d) * d))
+
+    by_mean = HeuristicGraspProposer(table_top_z=TABLE_Z)
+    by_column = HeuristicGraspProposer(table_top_z=TABLE_Z, config=HeuristicConfig(centre="column volume"))
+    assert line_offset(by_column) < 0.007 < line_offset(by_mean)
+    proposer = MapGraspProposer(table_top_z=TABLE_Z, config=MapGraspConfig(hypothesis_centre="column volume"))
+    assert proposer.hypotheses.config.centre == "column volume"
+    with pytest.raises(ValueError, match="hypothesis_centre"):
+        MapGraspConfig(hypothesis_centre="median").validate()
+    with pytest.raises(ValueError, match="centre"):
+        HeuristicGraspProposer(table_top_z=TABLE_Z, config=HeuristicConfig(centre="median"))

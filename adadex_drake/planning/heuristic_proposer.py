@@ -39,6 +39,54 @@ class HeuristicConfig:
     orientation_tolerance: float = np.deg2rad(25.0)
     finger_spacing: float = 0.02  # m, spacing of the finger contacts along x_P (the knuckles are 22 mm apart)
     min_opening: float = 0.025  # m, the shortest empty stretch along the grasp line that a thumb can go into
+    #: where the grasp line crosses the object (`grasp_centre`): "mean", the cloud's mean point, or
+    #: "column volume", the centroid of the cloud's height map above the table (its mass centre if it is
+    #: solid and uniform: a hammer's heavy head pulls it, which the head's few seen points do not).
+    centre: str = "mean"
+    centre_cell: float = 0.005  # m, the height map's cell for "column volume"
+    #: m; "column volume" keeps the mean unless the centroid is at least this far from it in xy (a
+    #: symmetric object's difference, up to 8 mm on the registry's clouds, is the cloud's noise, not its mass).
+    centre_min_shift: float = 0.01
+
+    def validate(self) -> "HeuristicConfig":
+        if self.centre not in GRASP_CENTRES:
+            raise ValueError(f"HeuristicConfig.centre must be one of {GRASP_CENTRES}, got {self.centre!r}")
+        if not (self.centre_cell > 0 and self.centre_min_shift >= 0):
+            raise ValueError(f"HeuristicConfig: centre_cell must be > 0 and centre_min_shift >= 0, got "
+                             f"{self.centre_cell}, {self.centre_min_shift}")
+        return self
+
+
+GRASP_CENTRES = ("mean", "column volume")
+
+
+def grasp_centre(points_W: np.ndarray, table_top_z: float, method: str = "mean", cell: float = 0.005,
+                 min_shift: float = 0.0) -> np.ndarray:
+    """The point (W, m) the grasp line goes through, for a cloud (N, 3) in W.
+
+    "mean": the cloud's mean. "column volume": x, y the centroid of the cloud's height map (each occupied
+    `cell` x `cell` column weighted by its highest point's height above the table, i.e. the volume under the
+    seen top surface), z the mean's, unless that is less than `min_shift` (m) from the mean in xy, where the
+    mean is kept. Cameras see a surface, so a long thin part (a handle) holds more of the
+    cloud's points than its share of the mass; the columns weigh by volume instead.
+    """
+    pts = np.asarray(points_W, dtype=float)
+    c = pts.mean(axis=0)
+    if method == "mean":
+        return c
+    if method != "column volume":
+        raise ValueError(f"grasp_centre: method must be one of {GRASP_CENTRES}, got {method!r}")
+    cells = np.floor(pts[:, :2] / cell).astype(np.int64)
+    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+    top = np.full(len(keys), -np.inf)
+    np.maximum.at(top, inverse.ravel(), pts[:, 2])
+    height = np.clip(top - table_top_z, 0.0, None)
+    if height.sum() <= 0:
+        return c
+    xy = ((keys + 0.5) * cell * height[:, None]).sum(axis=0) / height.sum()
+    if np.linalg.norm(xy - c[:2]) < min_shift:
+        return c
+    return np.array([xy[0], xy[1], c[2]])
 
 
 class GraspProposalError(AdadexError, RuntimeError):
@@ -50,7 +98,7 @@ class HeuristicGraspProposer:
 
     def __init__(self, *, table_top_z: float, config: HeuristicConfig | None = None, ik: ContactIK | None = None):
         """ik: a `ContactIK` to share (its tolerances then rule); default one built from the config's."""
-        self.config = config or HeuristicConfig()
+        self.config = (config or HeuristicConfig()).validate()
         self.table_top_z = table_top_z
         self.ik = ik or ContactIK(shadow_hand_spec(), ContactIKConfig(
             pad_tolerance=self.config.pad_tolerance, orientation_tolerance=self.config.orientation_tolerance))
@@ -81,9 +129,10 @@ class HeuristicGraspProposer:
         if not np.all(np.isfinite(pts)):
             raise GraspProposalError("object point cloud has non-finite points")
         cfg = self.config
-        c = pts.mean(axis=0)
-        xy = pts[:, :2] - c[:2]
+        mean = pts.mean(axis=0)
+        xy = pts[:, :2] - mean[:2]
         evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))
+        c = grasp_centre(pts, self.table_top_z, cfg.centre, cfg.centre_cell, cfg.centre_min_shift)
         a0 = np.array([*evecs[:, 0], 0.0])  # narrowest horizontal direction
         # Point the fingers away from the cameras' side (+x world) when ambiguous, for a consistent choice.
         if a0[0] < 0:

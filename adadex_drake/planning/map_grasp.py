@@ -30,7 +30,12 @@ from scipy.spatial import cKDTree
 from adadex_drake.hand.spec import NUM_PADS
 from adadex_drake.hand.state import STATE_DIM, HandState
 from adadex_drake.planning.contact_ik import ContactIKError
-from adadex_drake.planning.heuristic_proposer import GraspProposalError, HeuristicGraspProposer
+from adadex_drake.planning.heuristic_proposer import (
+    GRASP_CENTRES,
+    GraspProposalError,
+    HeuristicConfig,
+    HeuristicGraspProposer,
+)
 from adadex_drake.planning.map_decoder import ContactMapDecoder, MapDecoderConfig, map_around_grasp
 
 __all__ = ["MapGraspConfig", "MapGraspProposal", "MapGraspProposer"]
@@ -58,6 +63,11 @@ class MapGraspConfig:
     #: within each direction, the mirrored hypothesis (the thumb on the side away from the cameras, the
     #: fingers on the seen side) before the other one (a development option, docs/closed_loop.md).
     mirrored_first: bool = False
+    #: where the hypotheses' grasp lines cross the object: `HeuristicConfig.centre` ("mean" or "column
+    #: volume": the height map's centroid where it is 1 cm or more from the mean, a tool's heavy head; on
+    #: development scenes +4 -1 of 140 registry trials, every one a tool, and no change on 80 real-mesh
+    #: ones, docs/first_grasp.md). The heuristic baseline keeps the mean.
+    hypothesis_centre: str = "column volume"
     #: add the outer-wall pinches (`HeuristicGraspProposer.hypotheses(outer_wall=True)`): the thumb inside
     #: an opening (a bowl's rim, a ring's hole), at `wall_height_fraction` below the top.
     outer_wall: bool = True
@@ -81,6 +91,9 @@ class MapGraspConfig:
         if not (self.region_radius > 0 and 0 <= self.min_probability <= 1):
             raise ValueError(f"MapGraspConfig: region_radius must be > 0 and min_probability in [0, 1], got "
                              f"{self.region_radius}, {self.min_probability}")
+        if self.hypothesis_centre not in GRASP_CENTRES:
+            raise ValueError(f"MapGraspConfig.hypothesis_centre must be one of {GRASP_CENTRES}, got "
+                             f"{self.hypothesis_centre!r}")
         if self.ranking not in RANKINGS:
             raise ValueError(f"MapGraspConfig.ranking must be one of {RANKINGS}, got {self.ranking!r}")
         self.decoder.validate()
@@ -111,7 +124,8 @@ class MapGraspProposer:
     def __init__(self, *, table_top_z: float, config: MapGraspConfig | None = None):
         self.config = (config or MapGraspConfig()).validate()
         self.decoder = ContactMapDecoder(self.config.decoder)
-        self.hypotheses = HeuristicGraspProposer(table_top_z=table_top_z, ik=self.decoder.ik)  # one kinematic plant
+        self.hypotheses = HeuristicGraspProposer(  # one kinematic plant
+            table_top_z=table_top_z, config=HeuristicConfig(centre=self.config.hypothesis_centre), ik=self.decoder.ik)
         self.kin = self.decoder.ik.kin
 
     def pad_positions(self, s: HandState) -> np.ndarray:
