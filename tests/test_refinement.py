@@ -938,6 +938,32 @@ def test_after_the_switch_a_drop_looks_again_and_takes_the_next_hypothesis_until
     assert look[0]["action"] == "propose" and "no contact hypothesis 2" in look[0]["reason"], look
 
 
+def test_a_drop_switches_to_the_next_hypothesis_on_the_cloud_seen_after_it():
+    """switch_after_drops = 1: a grasp the classifier accepted is dropped in the lift; the look after it takes
+    hypothesis 1 on the new cloud (no correction), and the drops after that the hypotheses after it."""
+    judge, corrector, source = RecordingJudge(0.9), ShiftCorrector(), SteppedHypotheses()
+    config = RefinementConfig(lift_check=True, lift_check_regrasp="look_correct", switch_after_drops=1,
+                              lift_check_min_pads=3, max_iterations=3)  # the touch has 2 pads: every lift drops
+    offset = np.array([0.02, 0.01, 0.0])
+    status, log, _, _ = run_real_loop(judge, corrector, config, 12.0, hypotheses=source,
+                                      moved=(0.05, lambda xyz, rgb: (xyz + offset, rgb)))
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    looks = [e for e in log if e.get("check") == "look"]
+    assert [e["hypothesis"] for e in looks] == [1, 2, 3] and "after drop 1" in looks[0]["reason"], looks
+    assert corrector.calls == [] and [n for n, _ in source.calls] == [1, 2, 3]
+    assert status.regrasps == 3  # K = 3 switches; the last hypothesis's lift goes on
+    xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
+    moved = point_cloud_to_numpy(numpy_to_point_cloud(xyz + offset, rgb))[0]
+    expected = HeuristicGraspProposer(table_top_z=0.0).propose(moved).p + [0.0, 0.0, 3 * source.step]
+    np.testing.assert_allclose(status.target.p, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="switch_after_drops must be >= 0"):
+        RefinementConfig(switch_after_drops=-1)
+    with pytest.raises(ValueError, match="needs a look again"):
+        RefinementConfig(switch_after_drops=1)
+    with pytest.raises(ValueError, match="needs a HypothesisSource"):
+        GraspRefinement(RecordingJudge(), ShiftCorrector(), config, mapping_radius=RADIUS)
+
+
 def test_the_switch_needs_a_look_and_a_hypothesis_source():
     with pytest.raises(ValueError, match="needs a look again"):
         RefinementConfig(switch_after_rejections=2, lift_check=True)

@@ -264,7 +264,7 @@ def _refinement(scenario, ctx, judge, corrector, **loop):
     from adadex_drake.systems.grasp_refinement import GraspRefinement
     config = _refinement_config(ctx, **loop)
     hypotheses = None
-    if config.switch_after_rejections:  # the contact hypotheses of the first grasp's own order
+    if config.switches:  # the contact hypotheses of the first grasp's own order
         from adadex_drake.planning.next_hypothesis import NextHypothesisCorrector
         hypotheses = NextHypothesisCorrector(map_grasp_config(ctx))
     return GraspRefinement(judge, corrector, config, mapping_radius=scenario.tactile.mapping_radius,
@@ -453,6 +453,13 @@ def _registry() -> dict[str, MethodSpec]:
                    _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
                               lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
                               sequencer={"regain_rest_height": True}),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-drop-switch-check", "as adadexgrasp-switch-check; the look after the first drop "
+                   "the lift check sees also takes the next contact hypothesis instead of the adapter's correction "
+                   "(RefinementConfig.switch_after_drops)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
+                              lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
+                              switch_after_drops=1, sequencer={"regain_rest_height": True}),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "
                    "the cameras' view, the object is seen again where the drop left it, and the re-grasp is "

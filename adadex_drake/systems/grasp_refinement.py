@@ -31,7 +31,10 @@ corrections are planned. From then on the pads judge: each hypothesis is lifted 
 says (y is still logged), and a drop the lift check sees looks again and takes the hypothesis after it on
 the cloud seen then. On the real meshes the classifier rejects the adapter's corrections of a failing grasp
 as it rejects the grasp (y ~0.1, five times), while another hypothesis lifts most such scenes and the pads
-see a dropped one (`docs/closed_loop.md`). Every switch counts in k.
+see a dropped one (`docs/closed_loop.md`). Every switch counts in k. ``switch_after_drops`` = m does the
+same after the m-th drop the lift check sees: the look after it takes the next hypothesis on the cloud seen
+then instead of the adapter's correction (an object the drop turned over still gets the proposer's grasp
+under ``propose_when_turned_over``).
 
 With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
@@ -157,9 +160,17 @@ class RefinementConfig:
     # hypothesis on the cloud seen then; every later grasp is lifted for the pads to judge, and a drop takes
     # the hypothesis after it (see the module docstring). 0: off (the classifier and the corrector to the end).
     switch_after_rejections: int = 0
+    # After this many drops the lift check saw, the look after the drop takes the next contact hypothesis on
+    # the new cloud (and switches, as above) instead of the correction. 0: off.
+    switch_after_drops: int = 0
 
     def __post_init__(self):
         self.validate()
+
+    @property
+    def switches(self) -> bool:
+        """Whether the loop can switch to the next contact hypothesis (it then needs a `HypothesisSource`)."""
+        return bool(self.switch_after_rejections or self.switch_after_drops)
 
     def validate(self) -> None:
         """Raises ValueError naming a bad field (yaml_load_typed bypasses __post_init__: call this)."""
@@ -188,9 +199,12 @@ class RefinementConfig:
         if self.switch_after_rejections < 0:
             raise ValueError(f"RefinementConfig.switch_after_rejections must be >= 0, got "
                              f"{self.switch_after_rejections}")
-        if self.switch_after_rejections and self.lift_check_regrasp == "correct":
-            raise ValueError("RefinementConfig.switch_after_rejections needs a look again: set lift_check and "
-                             "lift_check_regrasp 'look_correct' or 'look_propose'")
+        if self.switch_after_drops < 0:
+            raise ValueError(f"RefinementConfig.switch_after_drops must be >= 0, got {self.switch_after_drops}")
+        if self.switches and (self.lift_check_regrasp == "correct" or not self.lift_check):
+            raise ValueError("RefinementConfig: switching hypotheses (switch_after_rejections, switch_after_drops) "
+                             "needs a look again: set lift_check and lift_check_regrasp 'look_correct' or "
+                             "'look_propose'")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -212,6 +226,7 @@ class RefinementMemory:
     returned: bool = False  # the final re-grasp back to the best-judged grasp was commanded
     cloud: tuple | None = None  # latched (xyz_W (N, 3), rgb (N, 3))
     rejections: int = 0  # judgements with y <= tau so far
+    drops: int = 0  # lift-check alarms so far
     switching: bool = False  # switch_after_rejections reached: hypotheses judged by the pads from now on
     hypothesis: int = 0  # the contact hypothesis of the grasp at hand, once switching (0: the first grasp)
     errors: list = field(default_factory=list)  # one dict per failed step: component, iteration, time, error
@@ -358,13 +373,13 @@ class GraspRefinement(VisuoTactileInputs):
           config: thresholds and rate (default `RefinementConfig()`), validated here.
           mapping_radius: m, P_vt's mapping radius: the scenario's ``tactile.mapping_radius`` (the data's).
           hypotheses: a `HypothesisSource` (e.g. `planning.next_hypothesis.NextHypothesisCorrector` with the
-            proposer's `MapGraspConfig`); needed by ``switch_after_rejections``.
+            proposer's `MapGraspConfig`); needed by ``switch_after_rejections`` and ``switch_after_drops``.
         """
         super().__init__(mapping_radius)
         self.config = config or RefinementConfig()
         self.config.validate()
-        if self.config.switch_after_rejections and not isinstance(hypotheses, HypothesisSource):
-            raise ValueError("GraspRefinement: switch_after_rejections needs a HypothesisSource (hypotheses=), got "
+        if self.config.switches and not isinstance(hypotheses, HypothesisSource):
+            raise ValueError("GraspRefinement: switching hypotheses needs a HypothesisSource (hypotheses=), got "
                              f"{type(hypotheses).__name__}")
         self.hypotheses = hypotheses
         self.judge = as_judge(classifier)
@@ -539,6 +554,7 @@ class GraspRefinement(VisuoTactileInputs):
                 f"(need {cfg.lift_check_min_pads})")
         if memory.prelift is None or status.target is None:
             return keep_lifting(f"{what}, but no pre-lift observation to correct from")
+        memory.drops += 1
         if cfg.lift_check_regrasp != "correct":
             entry.update(action="look_again", reason=f"{what}: set it down and look again")
             return _decision_vector(Decision.LOOK_AGAIN)
@@ -578,6 +594,12 @@ class GraspRefinement(VisuoTactileInputs):
                 return fallback(f"looked again after the drop: the cloud's height changed by {change:+.0%} "
                                 f"({100 * metres:+.1f} cm), the object turned over: the proposer's grasp on the "
                                 "new cloud")
+        if cfg.switch_after_drops and memory.drops >= cfg.switch_after_drops:
+            switched = self._switch(memory, entry, memory.cloud[0],
+                                    f"looked again after drop {memory.drops}: contact hypothesis "
+                                    f"{memory.hypothesis + 1} on the new cloud")
+            if switched is not None:
+                return switched  # else (no further hypothesis, or its source failed) the correction
         # status.target is still the grasp whose lift was dropped: the look's queue plans no new grasp.
         decision = self._correct(memory, entry, memory.prelift.value, status.target,
                                  "looked again after the drop: the correction in the new cloud's frame", fallback,
