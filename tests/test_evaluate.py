@@ -271,7 +271,7 @@ def test_every_method_is_registered_with_its_name():
              "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
              "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check",
              "adadexgrasp-look-again", "adadexgrasp-look-again-correct", "adadexgrasp-carry-check",
-             "adadexgrasp-topple-check", "adadexgrasp-switch-check"}
+             "adadexgrasp-topple-check", "adadexgrasp-switch-check", "adadexgrasp-drop-switch-check"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -350,6 +350,10 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     assert refinement.config.switch_after_rejections == 2 and refinement.config.propose_when_turned_over
     assert refinement.hypotheses is not None and own.sequencer.regain_rest_height
     assert build_method("adadexgrasp-topple-check", ctx, copy.deepcopy(scenario)).refinement.hypotheses is None
+    # The drop switch: the switch check, and the look after the first drop takes the next hypothesis too.
+    refinement = build_method("adadexgrasp-drop-switch-check", ctx, copy.deepcopy(scenario)).refinement
+    assert refinement.config.switch_after_drops == 1 and refinement.config.switch_after_rejections == 2
+    assert refinement.hypotheses is not None and refinement.config.switches
 
 
 # ---- baselines ----------------------------------------------------------------------------------------
