@@ -510,6 +510,7 @@ def test_a_raising_judge_is_in_the_trial_record_and_the_reports_error_count(tmp_
     assert err["component"] == "judge" and err["iteration"] == 0 and err["time"] > 1.0
     assert err["error"] == "RuntimeError: classifier checkpoint is for another hand"
     assert has_error(rec) and rec["error"] is None and rec["iterations"] == 0 and rec["probabilities"] == []
+    assert rec["looks"] == [] and rec["switches"] == []  # the loop's record, copied whole (none switched here)
 
     out = tmp_path / "eval"
     out.mkdir()

@@ -152,7 +152,7 @@ def episode_record(rec: dict, result, scenario, *, closed_loop: bool, wall0: flo
         closed_loop=closed_loop, iterations=iterations, triggered=(iterations >= 1) if closed_loop else None,
         probabilities=ex.get("probabilities", []), corrections=ex.get("corrections", []),
         refinement_errors=ex.get("refinement_errors", []), lift_checks=ex.get("lift_checks", []),
-        looks=ex.get("looks", []),
+        looks=ex.get("looks", []), switches=ex.get("switches", []),
         proposer_error=ex.get("proposer_error", ""),
         first_grasp=ex.get("first_grasp"),
         tactile_force=force, tactile_intensity=intensity, contact_pads=int(touching.sum()),
