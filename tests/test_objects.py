@@ -665,6 +665,21 @@ def test_a_coacd_child_stopped_from_outside_is_not_recorded(tmp_path: Path, monk
     assert not raised.value.deterministic and not list(tmp_path.glob("*.failed"))
 
 
+def test_the_coacd_child_runs_under_a_memory_cap_and_a_run_past_it_is_recorded(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """CoACD once grew to 19.5 GB on a pybullet mesh: the child's address space is capped (RLIMIT_AS)."""
+    pytest.importorskip("coacd")
+    model = get_object("torus_00")
+    # The real child decomposes the torus (~120 MB resident) well inside a 1 GiB cap...
+    monkeypatch.setattr(drake_export, "COACD_MEMORY_LIMIT_BYTES", 1024**3)
+    assert len(drake_export.convex_decomposition(model.mesh)) > 1
+    # ...and at 200 MB its allocations fail: a clear error, recorded like a crash, the caller unharmed.
+    monkeypatch.setattr(drake_export, "COACD_MEMORY_LIMIT_BYTES", 200 * 1024**2)
+    with pytest.raises(drake_export.ConvexDecompositionError, match="exited 1") as raised:
+        model.write_drake_model(tmp_path, collision="convex_decomposition", hydroelastic="compliant")
+    assert raised.value.deterministic and len(list(tmp_path.glob("*.failed"))) == 1
+
+
 def test_simulate_lists_the_splits_then_the_training_extras(capsys: pytest.CaptureFixture) -> None:
     from adadex_drake.simulate import main
 

@@ -1,21 +1,26 @@
-"""Runs CoACD in a child process: ``python -m adadex_drake.objects.coacd_child IN.npz OUT.npz``.
+"""Runs CoACD in a child process: ``python -m adadex_drake.objects.coacd_child IN.npz OUT.npz [MAX_BYTES]``.
 
 CoACD is native code that can crash on meshes it does not expect (measured: a segfault on pybullet's
 ``teddy2_VHACD_CHs.obj``, a union of overlapping hulls), and a crash in the caller's process would take a
 whole evaluation or collection down with it. `drake_export.convex_decomposition` therefore runs it here.
 IN.npz holds ``vertices`` (V, 3), ``faces`` (F, 3) and the settings as scalars; OUT.npz gets the
-vertices of every piece CoACD returns as ``piece_<i>`` (the caller takes each piece's hull).
+vertices of every piece CoACD returns as ``piece_<i>`` (the caller takes each piece's hull). MAX_BYTES caps
+the child's address space (``RLIMIT_AS``) before CoACD is imported: an allocation past it fails and the child
+exits with an error instead of taking the machine's memory.
 """
 
+import resource
 import sys
 
 import numpy as np
 
 
 def main(argv: list[str]) -> int:
+    source, target, *limit = argv
+    if limit:
+        resource.setrlimit(resource.RLIMIT_AS, (int(limit[0]), int(limit[0])))
     import coacd
 
-    source, target = argv
     data = np.load(source)
     settings = {k: data[k].item() for k in data.files if k not in ("vertices", "faces")}
     coacd.set_log_level("error")

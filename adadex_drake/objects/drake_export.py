@@ -320,6 +320,12 @@ _KILLED_FROM_OUTSIDE = frozenset({signal.SIGKILL, signal.SIGTERM, signal.SIGINT,
 #: Not part of the export hash: a time limit does not change the pieces of a decomposition that finishes.
 COACD_TIME_LIMIT_S = 300.0
 
+#: bytes, the address space the CoACD child may map. On a few pybullet_data meshes CoACD's tree search grew
+#: one child to 19.5 GB of a 24 GB machine before its time limit; past this cap its allocations fail, the
+#: child exits with an error (recorded, like a crash) and the station uses the hull. Normal decompositions
+#: of the registry and pybullet meshes stay well below it. Not part of the export hash, like the time limit.
+COACD_MEMORY_LIMIT_BYTES = 4 * 1024**3
+
 #: The command that runs `adadex_drake.objects.coacd_child` (a module attribute so tests can replace it).
 COACD_CHILD_COMMAND = (sys.executable, "-m", "adadex_drake.objects.coacd_child")
 
@@ -368,7 +374,8 @@ def convex_decomposition(
                  preprocess_mode=settings.preprocess_mode, mcts_iterations=settings.mcts_iterations,
                  mcts_max_depth=settings.mcts_max_depth, max_ch_vertex=settings.max_ch_vertex, seed=settings.seed)
         try:
-            proc = subprocess.run([*COACD_CHILD_COMMAND, str(source), str(target)], capture_output=True, text=True,
+            proc = subprocess.run([*COACD_CHILD_COMMAND, str(source), str(target), str(int(COACD_MEMORY_LIMIT_BYTES))],
+                                  capture_output=True, text=True,
                                   timeout=COACD_TIME_LIMIT_S)
         except subprocess.TimeoutExpired as err:  # run() has killed the child
             raise ConvexDecompositionError(
