@@ -271,7 +271,8 @@ def test_every_method_is_registered_with_its_name():
              "intuitive-closed-loop-learned", "adadexgrasp-switch", "adadexgrasp-adapt-switch",
              "adadexgrasp-lift-check", "adadexgrasp-switch-lift-check", "adadexgrasp-adapt-switch-lift-check",
              "adadexgrasp-look-again", "adadexgrasp-look-again-correct", "adadexgrasp-carry-check",
-             "adadexgrasp-topple-check", "adadexgrasp-switch-check", "adadexgrasp-drop-switch-check"}
+             "adadexgrasp-topple-check", "adadexgrasp-switch-check", "adadexgrasp-drop-switch-check",
+             "adadexgrasp-release-check"}
     assert set(METHODS) == names
     for name, spec in METHODS.items():
         assert spec.name == name and len(spec.description) > 10, name
@@ -354,6 +355,10 @@ def test_learned_and_ablation_methods_build_their_pieces(tmp_path):
     refinement = build_method("adadexgrasp-drop-switch-check", ctx, copy.deepcopy(scenario)).refinement
     assert refinement.config.switch_after_drops == 1 and refinement.config.switch_after_rejections == 2
     assert refinement.hypotheses is not None and refinement.config.switches
+    # The release check: the switch check, and a pad letting go in the hold is a drop.
+    refinement = build_method("adadexgrasp-release-check", ctx, copy.deepcopy(scenario)).refinement
+    assert refinement.config.hold_release_time == 0.05 and refinement.config.switch_after_rejections == 2
+    assert refinement.config.lift_check_hold and refinement.hypotheses is not None
 
 
 # ---- baselines ----------------------------------------------------------------------------------------

@@ -657,12 +657,14 @@ FAST_SEQUENCER = SequencerConfig(min_reach_time=0.1, approach_time=0.1, close_ti
 
 
 def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, moved: tuple | None = None,
-                  pads_lost: tuple | None = None, sequencer: SequencerConfig = FAST_SEQUENCER, hypotheses=None):
+                  pads_lost: tuple | None = None, sequencer: SequencerConfig = FAST_SEQUENCER, hypotheses=None,
+                  touch_changes: tuple = ()):
     """GraspRefinement <-> GraspSequencer (IK planning against a box cloud), without physics: the measured
     state is held at the start pose (the sequencer reads it only to start) and the touch is `touch`'s (two
     pads pressing); the heuristic proposer's grasp on the cloud is the target. `moved` (t, f): from time t
     the object's cloud is f(xyz, rgb) -> (xyz, rgb), as after a drop. `pads_lost` (t0, t1): no pad presses
-    from t0 to t1. `sequencer`: the sequencer's settings; `hypotheses`: the refinement's HypothesisSource.
+    from t0 to t1. `touch_changes` ((t, (6,) intensity), ...): the pads' intensity from time t on.
+    `sequencer`: the sequencer's settings; `hypotheses`: the refinement's HypothesisSource.
     Returns (sequencer status, refinement log, commanded hand state at t_end, first target)."""
     xyz, rgb = box_cloud(n=256, seed=1, centre=[0.0, 0.0, 0.05])
     target = HeuristicGraspProposer(table_top_z=0.0).propose(xyz)
@@ -694,6 +696,7 @@ def run_real_loop(judge, corrector, config: RefinementConfig, t_end: float, *, m
     if pads_lost is not None:
         changes += [(pads_lost[0], lambda: intensity.FixValue(ctx, np.zeros(6))),
                     (pads_lost[1], lambda: intensity.FixValue(ctx, touch(xyz)[1]))]
+    changes += [(t, lambda v=np.asarray(v, dtype=float): intensity.FixValue(ctx, v)) for t, v in touch_changes]
     for t, change in sorted(changes, key=lambda c: c[0]):
         sim.AdvanceTo(t)
         change()
@@ -865,6 +868,44 @@ def test_lift_check_hold_watches_the_hold_too():
     plain, _, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), dataclasses.replace(
         config, lift_check_hold=False), 6.0, pads_lost=lost)
     assert [name for name, _ in plain.timeline][-3:] == ["lift", "hold", "done"] and plain.regrasps == 0
+
+
+def test_a_pad_that_lets_go_in_the_hold_while_another_presses_is_a_drop_with_hold_release_time():
+    # touch(): ff 0.3 and th 0.6 press; FAST_SEQUENCER holds from 0.73 to 0.83 s. From 0.75 s ff reads 0.01
+    # (below hold_release_intensity) while the thumb still presses: the lift check alone sees a carried object.
+    pressing = touch(np.zeros((16, 3)))[1]
+    ff_gone = pressing.copy()
+    ff_gone[0] = 0.01
+    changes = ((0.75, ff_gone), (1.5, pressing))
+    config = RefinementConfig(lift_check=True, lift_check_regrasp="look_correct", lift_check_hold=True,
+                              hold_release_time=0.05)
+    status, log, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), config, 6.0, touch_changes=changes)
+    assert status.failure == "" and status.mode == Mode.DONE, status.timeline
+    checks = [e for e in log if e.get("check") == "lift"]
+    assert [(e["stage"], e["action"], e["released"]) for e in checks] == [("hold", "look_again", ["ff"])], checks
+    assert "pad(s) ff pressed as the hold began" in checks[0]["reason"]
+    # The alarm comes hold_release_time after the pad let go (100 Hz updates), then the set-down.
+    assert 0.80 - 1e-9 <= checks[0]["time"] <= 0.82, checks[0]["time"]
+    stages = [name for name, _ in status.timeline]
+    i = stages.index("hold")
+    assert stages[i + 1:i + 7] == ["release", "release", "retreat", "retreat", "retreat", "reobserve"], stages
+    assert status.regrasps == 1 and stages[-3:] == ["lift", "hold", "done"]
+    # Off (the default), or a flicker shorter than hold_release_time, changes nothing.
+    for cfg, touch_changes in ((dataclasses.replace(config, hold_release_time=0.0), changes),
+                               (config, ((0.75, ff_gone), (0.78, pressing)))):
+        plain, plain_log, _, _ = run_real_loop(RecordingJudge(0.9), ShiftCorrector(), cfg, 6.0,
+                                               touch_changes=touch_changes)
+        assert [name for name, _ in plain.timeline][-3:] == ["lift", "hold", "done"] and plain.regrasps == 0
+        assert not [e for e in plain_log if e.get("check") == "lift"]
+
+
+def test_the_hold_release_check_needs_the_hold_watched_and_a_release_below_pressing():
+    with pytest.raises(ValueError, match="hold_release_time watches the hold"):
+        RefinementConfig(lift_check=True, hold_release_time=0.05)
+    with pytest.raises(ValueError, match="hold_release_intensity must lie in"):
+        RefinementConfig(hold_release_intensity=0.05)
+    with pytest.raises(ValueError, match="hold_release_time must be >= 0"):
+        RefinementConfig(hold_release_time=-1.0)
 
 
 def test_no_cloud_after_a_drop_fails_the_regrasp_with_its_reason():

@@ -461,6 +461,13 @@ def _registry() -> dict[str, MethodSpec]:
                               lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
                               switch_after_drops=1, sequencer={"regain_rest_height": True}),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
+        MethodSpec("adadexgrasp-release-check", "as adadexgrasp-switch-check; the hold is also lost when a pad "
+                   "that pressed as it began lets go for 50 ms while another still presses "
+                   "(RefinementConfig.hold_release_time)",
+                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
+                              lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
+                              hold_release_time=0.05, sequencer={"regain_rest_height": True}),
+                   models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "
                    "the cameras' view, the object is seen again where the drop left it, and the re-grasp is "
                    "the proposer's grasp on that cloud (RefinementConfig.lift_check_regrasp look_propose)",

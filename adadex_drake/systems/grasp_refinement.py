@@ -36,6 +36,12 @@ same after the m-th drop the lift check sees: the look after it takes the next h
 then instead of the adapter's correction (an object the drop turned over still gets the proposer's grasp
 under ``propose_when_turned_over``).
 
+With ``hold_release_time`` = T (and ``lift_check_hold``) the hold is also lost when a pad that pressed as
+the hold began has read below ``hold_release_intensity`` for T seconds on end while others still press: a
+tool turning about the pinch or a box sliding out lets go of one finger first (the pads the lift check
+counts stay above one until the object is gone). The alarm is the lift check's (a drop: looked at again
+and re-grasped as above).
+
 With ``final_grasp: best`` the
 loop does not lift the K-th correction when an earlier grasp was judged better: it re-grasps once more at
 the commanded grasp of the highest y_i and lifts that (a correction that made the grasp worse in the
@@ -77,6 +83,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 
 from adadex_drake.config.tactile import TactileConfig
+from adadex_drake.hand.spec import shadow_hand_spec
 from adadex_drake.hand.state import CORRECTION_DIM, STATE_DIM, HandState
 from adadex_drake.systems.grasp_adapter_system import CORRECTION_TARGETS, as_corrector
 from adadex_drake.systems.grasp_classifier_system import VisuoTactileInputs, as_judge
@@ -163,6 +170,12 @@ class RefinementConfig:
     # After this many drops the lift check saw, the look after the drop takes the next contact hypothesis on
     # the new cloud (and switches, as above) instead of the correction. 0: off.
     switch_after_drops: int = 0
+    # With lift_check_hold: the hold is also lost when a pad that pressed (>= lift_check_min_intensity) as
+    # the hold began reads below `hold_release_intensity` for `hold_release_time` (s) on end: the object
+    # turning or sliding out of the grasp while other pads still carry it. 0: off (the alarm is only that
+    # fewer than lift_check_min_pads press).
+    hold_release_time: float = 0.0
+    hold_release_intensity: float = 0.02
 
     def __post_init__(self):
         self.validate()
@@ -205,6 +218,14 @@ class RefinementConfig:
             raise ValueError("RefinementConfig: switching hypotheses (switch_after_rejections, switch_after_drops) "
                              "needs a look again: set lift_check and lift_check_regrasp 'look_correct' or "
                              "'look_propose'")
+        if not self.hold_release_time >= 0.0:
+            raise ValueError(f"RefinementConfig.hold_release_time must be >= 0 s, got {self.hold_release_time}")
+        if not 0.0 < self.hold_release_intensity < self.lift_check_min_intensity:
+            raise ValueError(f"RefinementConfig.hold_release_intensity must lie in (0, lift_check_min_intensity "
+                             f"= {self.lift_check_min_intensity}), got {self.hold_release_intensity}")
+        if self.hold_release_time > 0.0 and not (self.lift_check and self.lift_check_hold):
+            raise ValueError("RefinementConfig.hold_release_time watches the hold: set lift_check and "
+                             "lift_check_hold")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
@@ -230,6 +251,9 @@ class RefinementMemory:
     switching: bool = False  # switch_after_rejections reached: hypotheses judged by the pads from now on
     hypothesis: int = 0  # the contact hypothesis of the grasp at hand, once switching (0: the first grasp)
     errors: list = field(default_factory=list)  # one dict per failed step: component, iteration, time, error
+    # hold_release_time: ((mode, entry) of the hold, (6,) pads pressing as it began, (6,) s since when each of
+    # them reads released, nan while it presses); tuples, shared by the clones
+    hold_pads: tuple | None = None
 
     def __deepcopy__(self, memo):
         # Drake clones the abstract state at every update (100 Hz). An entry, once appended, is never changed
@@ -382,6 +406,7 @@ class GraspRefinement(VisuoTactileInputs):
             raise ValueError("GraspRefinement: switching hypotheses needs a HypothesisSource (hypotheses=), got "
                              f"{type(hypotheses).__name__}")
         self.hypotheses = hypotheses
+        self._pad_names = tuple(shadow_hand_spec().pad_names())  # the intensity input's order
         self.judge = as_judge(classifier)
         self.corrector = as_corrector(adapter, seed=self.config.seed,
                                       correction_target=self.config.correction_target)
@@ -541,7 +566,8 @@ class GraspRefinement(VisuoTactileInputs):
         k = memory.iteration
         intensity = np.asarray(self.get_intensity_input_port().Eval(context), dtype=float)
         pressing = int(np.sum(intensity >= cfg.lift_check_min_intensity))
-        if pressing >= cfg.lift_check_min_pads or k >= cfg.max_iterations:
+        released = self._released_pads(memory, lift_entry, intensity, float(context.get_time()))
+        if (pressing >= cfg.lift_check_min_pads and not released) or k >= cfg.max_iterations:
             return _decision_vector(Decision.WAIT)
         memory.checked_entry = lift_entry
         stage = lift_entry[0].name.lower()
@@ -550,8 +576,14 @@ class GraspRefinement(VisuoTactileInputs):
         memory.log.append(entry)
 
         keep_lifting = _lifting(memory, entry, Decision.WAIT)  # WAIT: the sequencer's lift goes on
-        what = (f"lift check: {pressing} pad(s) press >= {cfg.lift_check_min_intensity:g} during the {stage} "
-                f"(need {cfg.lift_check_min_pads})")
+        if pressing >= cfg.lift_check_min_pads:
+            names = [self._pad_names[i] for i in released]
+            entry["released"] = names
+            what = (f"hold check: pad(s) {', '.join(names)} pressed as the hold began and read < "
+                    f"{cfg.hold_release_intensity:g} for {cfg.hold_release_time:g} s")
+        else:
+            what = (f"lift check: {pressing} pad(s) press >= {cfg.lift_check_min_intensity:g} during the {stage} "
+                    f"(need {cfg.lift_check_min_pads})")
         if memory.prelift is None or status.target is None:
             return keep_lifting(f"{what}, but no pre-lift observation to correct from")
         memory.drops += 1
@@ -559,6 +591,22 @@ class GraspRefinement(VisuoTactileInputs):
             entry.update(action="look_again", reason=f"{what}: set it down and look again")
             return _decision_vector(Decision.LOOK_AGAIN)
         return self._correct(memory, entry, memory.prelift.value, status.target, what, keep_lifting)
+
+    def _released_pads(self, memory: RefinementMemory, lift_entry: tuple, intensity: np.ndarray, t: float) -> list:
+        """With ``hold_release_time`` during a hold: the pads (indices) that pressed as the hold began and have
+        read below ``hold_release_intensity`` for ``hold_release_time`` s (t, s); updates ``memory.hold_pads``."""
+        cfg = self.config
+        if cfg.hold_release_time <= 0.0 or lift_entry[0] != Mode.HOLD:
+            return []
+        if memory.hold_pads is None or memory.hold_pads[0] != lift_entry:  # the hold's first watched update
+            memory.hold_pads = (lift_entry, tuple(bool(x) for x in intensity >= cfg.lift_check_min_intensity),
+                                (float("nan"),) * len(intensity))
+            return []
+        _, pressed, since = memory.hold_pads
+        since = tuple((s if np.isfinite(s) else t) if p and x < cfg.hold_release_intensity else float("nan")
+                      for p, x, s in zip(pressed, intensity, since))
+        memory.hold_pads = (lift_entry, pressed, since)
+        return [i for i, s in enumerate(since) if np.isfinite(s) and t - s >= cfg.hold_release_time - 1e-9]
 
     def _after_look(self, context, status: SequencerStatus, memory: RefinementMemory) -> np.ndarray:
         """In REOBSERVE (after LOOK_AGAIN): latches the cloud seen now and decides the re-grasp (PROPOSE, or
