@@ -386,6 +386,11 @@ def _with_name(fn, **kw):
     return lambda ctx, scenario, name: fn(ctx, scenario, name, **kw)
 
 
+#: The full method's loop (adadexgrasp-switch-check), which its development variants extend.
+_SWITCH_CHECK = dict(lift_check=True, lift_check_regrasp="look_correct", lift_check_hold=True,
+                     propose_when_turned_over=True, switch_after_rejections=2, sequencer={"regain_rest_height": True})
+
+
 # Evaluation name -> training ablation name (`adadex_drake.training.ablations.ABLATIONS`), with the paper's
 # row and numbers (Table 2 and the supplementary).
 ABLATION_METHODS: dict[str, tuple[str, str, tuple | None]] = {
@@ -450,23 +455,17 @@ def _registry() -> dict[str, MethodSpec]:
                    "predicted failure the re-grasp is the next contact hypothesis of the first grasp's order, "
                    "each later grasp is lifted for the pads to judge, and a drop is looked at again and answered "
                    "by the hypothesis after it (RefinementConfig.switch_after_rejections)",
-                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
-                              lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
-                              sequencer={"regain_rest_height": True}),
+                   _with_name(_build_adadexgrasp, **_SWITCH_CHECK),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-drop-switch-check", "as adadexgrasp-switch-check; the look after the first drop "
                    "the lift check sees also takes the next contact hypothesis instead of the adapter's correction "
                    "(RefinementConfig.switch_after_drops)",
-                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
-                              lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
-                              switch_after_drops=1, sequencer={"regain_rest_height": True}),
+                   _with_name(_build_adadexgrasp, **_SWITCH_CHECK, switch_after_drops=1),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-release-check", "as adadexgrasp-switch-check; the hold is also lost when a pad "
                    "that pressed as it began lets go for 50 ms while another still presses "
                    "(RefinementConfig.hold_release_time)",
-                   _with_name(_build_adadexgrasp, lift_check=True, lift_check_regrasp="look_correct",
-                              lift_check_hold=True, propose_when_turned_over=True, switch_after_rejections=2,
-                              hold_release_time=0.05, sequencer={"regain_rest_height": True}),
+                   _with_name(_build_adadexgrasp, **_SWITCH_CHECK, hold_release_time=0.05),
                    models=("cmap", "pose", "classifier", "adapter"), closed_loop=True),
         MethodSpec("adadexgrasp-look-again", "as adadexgrasp-lift-check, but after the abort the hand leaves "
                    "the cameras' view, the object is seen again where the drop left it, and the re-grasp is "
