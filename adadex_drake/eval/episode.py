@@ -217,18 +217,18 @@ def first_grasp_extras(proposer, root_context) -> dict:
 
 def refinement_extras(pipeline: GraspPipeline, ctx) -> dict:
     """The closed loop's record: y_k per iteration, the corrections, how many were made, the lift checks
-    (time, pads pressing, action; ``RefinementConfig.lift_check``), the decisions after each look again (time,
-    action, the cloud's height change where it was measured, the contact hypothesis re-grasped once the loop
-    switched, ``RefinementConfig.switch_after_rejections``), every switch to a contact hypothesis (time,
-    hypothesis, reason) and the errors of its judge and corrector
+    (time, pads pressing, action, and the pads that let go for ``RefinementConfig.hold_release_time``;
+    ``lift_check``), the decisions after each look again (time, action, the cloud's height change where it
+    was measured, the contact hypothesis re-grasped once the loop switched, ``switch_after_rejections``),
+    every switch to a contact hypothesis (time, hypothesis, reason) and the errors of its judge and corrector
     (`GraspRefinement`'s refinement.errors: component, iteration, time, error)."""
     ref = pipeline.refinement
     if ref is None:
         return {}
     rctx = ref.GetMyContextFromRoot(ctx)
     log = ref.get_log_output_port().Eval(rctx)
-    checks = [{"time": e["time"], "stage": e["stage"], "pads_pressing": e["pads_pressing"], "action": e["action"]}
-              for e in log if e.get("check") == "lift"]
+    checks = [{"time": e["time"], "stage": e["stage"], "pads_pressing": e["pads_pressing"], "action": e["action"],
+               **({"released": e["released"]} if "released" in e else {})} for e in log if e.get("check") == "lift"]
     looks = [{"time": e["time"], "action": e["action"], "height_change": e.get("height_change"),
               "hypothesis": e.get("hypothesis")} for e in log if e.get("check") == "look"]
     switches = [{"time": e["time"], "hypothesis": e["hypothesis"], "reason": e["reason"]}
