@@ -903,7 +903,9 @@ def test_the_hold_release_check_needs_the_hold_watched_and_a_release_below_press
     with pytest.raises(ValueError, match="hold_release_time watches the hold"):
         RefinementConfig(lift_check=True, hold_release_time=0.05)
     with pytest.raises(ValueError, match="hold_release_intensity must lie in"):
-        RefinementConfig(hold_release_intensity=0.05)
+        RefinementConfig(lift_check=True, lift_check_hold=True, hold_release_time=0.05, hold_release_intensity=0.05)
+    # Off, the release threshold is not checked against a low pressing threshold.
+    assert RefinementConfig(lift_check_min_intensity=0.01).hold_release_time == 0.0
     with pytest.raises(ValueError, match="hold_release_time must be >= 0"):
         RefinementConfig(hold_release_time=-1.0)
 

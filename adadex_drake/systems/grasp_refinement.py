@@ -220,12 +220,13 @@ class RefinementConfig:
                              "'look_propose'")
         if not self.hold_release_time >= 0.0:
             raise ValueError(f"RefinementConfig.hold_release_time must be >= 0 s, got {self.hold_release_time}")
-        if not 0.0 < self.hold_release_intensity < self.lift_check_min_intensity:
-            raise ValueError(f"RefinementConfig.hold_release_intensity must lie in (0, lift_check_min_intensity "
-                             f"= {self.lift_check_min_intensity}), got {self.hold_release_intensity}")
-        if self.hold_release_time > 0.0 and not (self.lift_check and self.lift_check_hold):
-            raise ValueError("RefinementConfig.hold_release_time watches the hold: set lift_check and "
-                             "lift_check_hold")
+        if self.hold_release_time > 0.0:
+            if not (self.lift_check and self.lift_check_hold):
+                raise ValueError("RefinementConfig.hold_release_time watches the hold: set lift_check and "
+                                 "lift_check_hold")
+            if not 0.0 < self.hold_release_intensity < self.lift_check_min_intensity:
+                raise ValueError(f"RefinementConfig.hold_release_intensity must lie in (0, lift_check_min_intensity "
+                                 f"= {self.lift_check_min_intensity}), got {self.hold_release_intensity}")
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"RefinementConfig.correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
