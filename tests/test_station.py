@@ -252,3 +252,35 @@ def test_push_test_pushes_the_held_object():
     strict = run_episode(scenario, push_test=True, criteria=SuccessCriteria(push_max_displacement=1e-4),
                          log=lambda *a: None)
     assert not strict.success and strict.reason.startswith("push test")
+
+
+def test_pad_spheres_give_each_fingertip_several_contact_points_at_the_capsules_stiffness():
+    plain, spheres = MakeGraspStation(_scenario()), MakeGraspStation(_scenario(point_pad_spheres=3))
+    from pydrake.geometry import Capsule, Sphere
+
+    from adadex_drake.systems.tactile_sensor import pad_geometry_map
+
+    def geometries(station, link):
+        inspector = station.scene_graph.model_inspector()
+        body = station.plant.GetBodyByName(link, station.hand.instance)
+        return [(inspector.GetShape(g), inspector.GetPoseInFrame(g),
+                 inspector.GetProximityProperties(g).GetProperty("material", "point_contact_stiffness"), g)
+                for g in station.plant.GetCollisionGeometriesForBody(body)]
+
+    pads = pad_geometry_map(spheres.plant, spheres.hand)
+    for pad in spheres.hand.spec.pads:
+        before, after = geometries(plain, pad.link), geometries(spheres, pad.link)
+        if not isinstance(before[0][0], Capsule):  # the palm's box is left as it is
+            assert len(after) == len(before)
+            continue
+        (capsule, X_BG, k, _), = before
+        added = [(shape, X, kk, g) for shape, X, kk, g in after if isinstance(shape, Sphere)]
+        assert len(after) == 4 and len(added) == 3
+        assert sum(kk for _, _, kk, _ in after) == pytest.approx(k)  # a pad lying flat is as stiff as before
+        centres_G = np.array([(X_BG.inverse() @ X).translation() for _, X, _, _ in added])
+        np.testing.assert_allclose(centres_G[:, :2], 0.0, atol=1e-12)  # on the capsule's axis
+        np.testing.assert_allclose(sorted(centres_G[:, 2]), [-capsule.length() / 2, 0.0, capsule.length() / 2])
+        assert all(shape.radius() == capsule.radius() for shape, _, _, _ in added)
+        assert all(pads[g] == pad.pad_id for _, _, _, g in after)  # the tactile sensor reads them as the pad
+    with pytest.raises(ValueError, match="point_pad_spheres must be 0 or >= 2"):
+        _scenario(point_pad_spheres=1)

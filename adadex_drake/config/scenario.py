@@ -79,6 +79,10 @@ class Scenario:
     #: tactile pad, the distal links and the palm; the others touch through point contact). "pads" runs the
     #: default episode 1.6-2x faster but moves the grip's force between the links (docs/performance.md).
     hand_skin: str = "all"
+    #: Under contact "point": 0 (each fingertip pad is its capsule: one contact point per object piece) or
+    #: n >= 2 (n spheres along each capsule as well: a pad lying along a face presses it at several points,
+    #: which resist a twist about the pinch; `hand.model.AddPadSpheres`). A development option.
+    point_pad_spheres: int = 0
     seed: int = 0
     plant: MultibodyPlantConfig = field(default_factory=_default_plant_config)
     table: TableConfig = field(default_factory=TableConfig)
@@ -96,6 +100,8 @@ class Scenario:
             raise ValueError(f"scenario.contact must be one of {sorted(CONTACT_MODELS)}, got {self.contact!r}")
         if self.object_collision not in ("auto", "mesh", "convex_hull", "convex_decomposition"):
             raise ValueError(f"scenario.object_collision {self.object_collision!r} is not a collision mode")
+        if self.point_pad_spheres == 1 or self.point_pad_spheres < 0:
+            raise ValueError(f"scenario.point_pad_spheres must be 0 or >= 2, got {self.point_pad_spheres}")
         if self.hand_skin not in ("pads", "all"):
             raise ValueError(f"scenario.hand_skin must be 'pads' or 'all', got {self.hand_skin!r}")
         if self.object_scale <= 0:

@@ -40,7 +40,8 @@ from adadex_drake.config.perception import default_cameras
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
-from adadex_drake.hand.model import AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact, pad_link_names
+from adadex_drake.hand.model import (AddPadSpheres, AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact,
+                                     pad_link_names)
 from adadex_drake.objects.drake_export import ConvexDecompositionError, body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
@@ -185,6 +186,8 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     hand = AddShadowHand(plant)
     model, sdf = write_object_model(scenario)
     Parser(plant, "object").AddModels(str(sdf))
+    if scenario.contact == "point" and scenario.point_pad_spheres:
+        AddPadSpheres(hand, scene_graph, scenario.point_pad_spheres)
     ApplyHandCollisionFilters(hand, scene_graph)
     if scenario.contact == "point":
         UseHandPointContact(hand, scene_graph)

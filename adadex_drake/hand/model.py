@@ -20,11 +20,13 @@ import numpy as np
 from pydrake.common.eigen_geometry import AngleAxis
 from pydrake.geometry import (
     AddContactMaterial,
+    Capsule,
     CollisionFilterDeclaration,
     GeometrySet,
     ProximityProperties,
     RoleAssign,
     SceneGraph,
+    Sphere,
 )
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.parsing import Parser
@@ -288,6 +290,40 @@ def ApplyHandCollisionFilters(hand: HandModel, scene_graph: SceneGraph) -> None:
     for a, b in hand.spec.collision_pairs:
         decl.AllowBetween(GeometrySet(geoms[a]), GeometrySet(geoms[b]))
     scene_graph.collision_filter_manager().Apply(decl)
+
+
+def AddPadSpheres(hand: HandModel, scene_graph: SceneGraph, count: int) -> None:
+    """Gives each fingertip pad `count` (>= 2) contact points: spheres of its capsule's radius on the capsule's
+    axis, from one end-cap centre to the other, each with the capsule's point-contact stiffness / (count + 1),
+    the capsule keeping the same share (call before `ApplyHandCollisionFilters` and `UseHandPointContact`).
+
+    Drake's point contact makes one contact point per geometry pair, so a capsule pad pressing a flat face
+    resists no twist about the face normal (an off-centre tool turns about the pinch in the hold). With the
+    spheres, a pad lying along a face presses it at up to count + 1 points along the finger, a lever against
+    that twist; the total stiffness of a pad lying flat is the capsule's, as before.
+    """
+    if count < 2:
+        raise ValueError(f"AddPadSpheres: count must be >= 2, got {count}")
+    plant, inspector = hand.plant, scene_graph.model_inspector()
+    source_id = plant.get_source_id()
+    for pad in hand.spec.pads:
+        body = plant.GetBodyByName(pad.link, hand.instance)
+        capsules = [g for g in plant.GetCollisionGeometriesForBody(body) if isinstance(inspector.GetShape(g), Capsule)]
+        for geometry_id in capsules:
+            capsule = inspector.GetShape(geometry_id)
+            X_BG = inspector.GetPoseInFrame(geometry_id)
+            old = inspector.GetProximityProperties(geometry_id)
+            share = old.GetProperty("material", "point_contact_stiffness") / (count + 1)
+            props = ProximityProperties(old)
+            props.UpdateProperty("material", "point_contact_stiffness", share)
+            scene_graph.AssignRole(source_id, geometry_id, props, RoleAssign.kReplace)
+            sphere_props = ProximityProperties()
+            AddContactMaterial(dissipation=old.GetProperty("material", "hunt_crossley_dissipation"),
+                               point_stiffness=share, friction=old.GetProperty("material", "coulomb_friction"),
+                               properties=sphere_props)
+            for i, z in enumerate(np.linspace(-0.5 * capsule.length(), 0.5 * capsule.length(), count)):
+                plant.RegisterCollisionGeometry(body, X_BG @ RigidTransform([0.0, 0.0, float(z)]),
+                                                Sphere(capsule.radius()), f"{pad.link}_pad_sphere_{i}", sphere_props)
 
 
 def UseHandPointContact(hand: HandModel, scene_graph: SceneGraph, *, keep_links=()) -> None:
