@@ -40,8 +40,13 @@ from adadex_drake.config.perception import default_cameras
 from adadex_drake.config.scenario import Scenario
 from adadex_drake.diagrams.cameras import AddObjectCameras
 from adadex_drake.diagrams.station_interface import TACTILE_PORTS, StationBase
-from adadex_drake.hand.model import (AddPadSpheres, AddShadowHand, ApplyHandCollisionFilters, UseHandPointContact,
-                                     pad_link_names)
+from adadex_drake.hand.model import (
+    AddPadSpheres,
+    AddShadowHand,
+    ApplyHandCollisionFilters,
+    UseHandPointContact,
+    pad_link_names,
+)
 from adadex_drake.objects.drake_export import ConvexDecompositionError, body_name
 from adadex_drake.objects.object_model import ObjectModel
 from adadex_drake.objects.registry import cache_dir, resolve_object
