@@ -284,3 +284,18 @@ def test_pad_spheres_give_each_fingertip_several_contact_points_at_the_capsules_
         assert all(pads[g] == pad.pad_id for _, _, _, g in after)  # the tactile sensor reads them as the pad
     with pytest.raises(ValueError, match="point_pad_spheres must be 0 or >= 2"):
         _scenario(point_pad_spheres=1)
+    with pytest.raises(ValueError, match="applies to contact 'point' only"):
+        _scenario(point_pad_spheres=3, contact="hydroelastic")
+
+
+def test_the_pad_spheres_scenario_is_the_default_one_with_three_spheres_under_point_contact():
+    from pathlib import Path
+
+    from pydrake.common.yaml import yaml_dump_typed
+
+    import adadex_drake
+
+    shipped = load_scenario(filename=Path(adadex_drake.__file__).parent / "assets/scenarios/pad_spheres.yaml")
+    default = load_scenario()
+    default.contact, default.point_pad_spheres = "point", 3
+    assert yaml_dump_typed(shipped) == yaml_dump_typed(default)

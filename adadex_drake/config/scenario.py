@@ -102,6 +102,9 @@ class Scenario:
             raise ValueError(f"scenario.object_collision {self.object_collision!r} is not a collision mode")
         if self.point_pad_spheres == 1 or self.point_pad_spheres < 0:
             raise ValueError(f"scenario.point_pad_spheres must be 0 or >= 2, got {self.point_pad_spheres}")
+        if self.point_pad_spheres and self.contact != "point":
+            raise ValueError(f"scenario.point_pad_spheres applies to contact 'point' only (the pads are compliant "
+                             f"under {self.contact!r}); set it to 0 or use --contact point")
         if self.hand_skin not in ("pads", "all"):
             raise ValueError(f"scenario.hand_skin must be 'pads' or 'all', got {self.hand_skin!r}")
         if self.object_scale <= 0:

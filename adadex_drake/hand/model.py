@@ -293,9 +293,10 @@ def ApplyHandCollisionFilters(hand: HandModel, scene_graph: SceneGraph) -> None:
 
 
 def AddPadSpheres(hand: HandModel, scene_graph: SceneGraph, count: int) -> None:
-    """Gives each fingertip pad `count` (>= 2) contact points: spheres of its capsule's radius on the capsule's
-    axis, from one end-cap centre to the other, each with the capsule's point-contact stiffness / (count + 1),
-    the capsule keeping the same share (call before `ApplyHandCollisionFilters` and `UseHandPointContact`).
+    """Adds `count` (>= 2) spheres to each capsule pad (the fingertips; the palm's box is left as it is): of the
+    capsule's radius, on its axis from one end-cap centre to the other, each with the capsule's point-contact
+    stiffness / (count + 1), the capsule keeping the same share (call before `ApplyHandCollisionFilters` and
+    `UseHandPointContact`).
 
     Drake's point contact makes one contact point per geometry pair, so a capsule pad pressing a flat face
     resists no twist about the face normal (an off-centre tool turns about the pinch in the hold). With the

@@ -374,9 +374,8 @@ def convex_decomposition(
                  preprocess_mode=settings.preprocess_mode, mcts_iterations=settings.mcts_iterations,
                  mcts_max_depth=settings.mcts_max_depth, max_ch_vertex=settings.max_ch_vertex, seed=settings.seed)
         try:
-            proc = subprocess.run([*COACD_CHILD_COMMAND, str(source), str(target), str(int(COACD_MEMORY_LIMIT_BYTES))],
-                                  capture_output=True, text=True,
-                                  timeout=COACD_TIME_LIMIT_S)
+            command = [*COACD_CHILD_COMMAND, str(source), str(target), str(int(COACD_MEMORY_LIMIT_BYTES))]
+            proc = subprocess.run(command, capture_output=True, text=True, timeout=COACD_TIME_LIMIT_S)
         except subprocess.TimeoutExpired as err:  # run() has killed the child
             raise ConvexDecompositionError(
                 f"CoACD ran past its {COACD_TIME_LIMIT_S:g} s limit on a {len(mesh.faces)}-face mesh") from err
