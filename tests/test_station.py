@@ -255,7 +255,8 @@ def test_push_test_pushes_the_held_object():
 
 
 def test_pad_spheres_give_each_fingertip_several_contact_points_at_the_capsules_stiffness():
-    plain, spheres = MakeGraspStation(_scenario()), MakeGraspStation(_scenario(point_pad_spheres=3))
+    assert load_scenario().point_pad_spheres == 3  # the default
+    plain, spheres = MakeGraspStation(_scenario(point_pad_spheres=0)), MakeGraspStation(_scenario())
     from pydrake.geometry import Capsule, Sphere
 
     from adadex_drake.systems.tactile_sensor import pad_geometry_map
@@ -284,18 +285,23 @@ def test_pad_spheres_give_each_fingertip_several_contact_points_at_the_capsules_
         assert all(pads[g] == pad.pad_id for _, _, _, g in after)  # the tactile sensor reads them as the pad
     with pytest.raises(ValueError, match="point_pad_spheres must be 0 or >= 2"):
         _scenario(point_pad_spheres=1)
-    with pytest.raises(ValueError, match="applies to contact 'point' only"):
-        _scenario(point_pad_spheres=3, contact="hydroelastic")
+    # Under hydroelastic contact the compliant pads touch through patches: no spheres are added.
+    hydro = MakeGraspStation(_scenario(contact="hydroelastic"))
+    assert all(not isinstance(shape, Sphere) for pad in hydro.hand.spec.pads
+               for shape, _, _, _ in geometries(hydro, pad.link))
 
 
-def test_the_pad_spheres_scenario_is_the_default_one_with_three_spheres_under_point_contact():
+@pytest.mark.parametrize("name, fields", [("pad_spheres.yaml", {"contact": "point"}),
+                                          ("capsule_pads.yaml", {"point_pad_spheres": 0})])
+def test_the_pad_scenario_files_are_the_default_one_with_their_fields(name, fields):
     from pathlib import Path
 
     from pydrake.common.yaml import yaml_dump_typed
 
     import adadex_drake
 
-    shipped = load_scenario(filename=Path(adadex_drake.__file__).parent / "assets/scenarios/pad_spheres.yaml")
+    shipped = load_scenario(filename=Path(adadex_drake.__file__).parent / "assets/scenarios" / name)
     default = load_scenario()
-    default.contact, default.point_pad_spheres = "point", 3
+    for key, value in fields.items():
+        setattr(default, key, value)
     assert yaml_dump_typed(shipped) == yaml_dump_typed(default)

@@ -79,10 +79,13 @@ class Scenario:
     #: tactile pad, the distal links and the palm; the others touch through point contact). "pads" runs the
     #: default episode 1.6-2x faster but moves the grip's force between the links (docs/performance.md).
     hand_skin: str = "all"
-    #: Under contact "point": 0 (each fingertip pad is its capsule: one contact point per object piece) or
-    #: n >= 2 (n spheres along each capsule as well: a pad lying along a face presses it at several points,
-    #: which resist a twist about the pinch; `hand.model.AddPadSpheres`). A development option.
-    point_pad_spheres: int = 0
+    #: Under contact "point": n >= 2 spheres of the capsule's radius along each fingertip capsule as well
+    #: (`hand.model.AddPadSpheres`): a pad lying along a face presses it at several points, which resist a
+    #: twist about the pinch (one contact point per pad resists none; docs/closed_loop.md), or 0 for the
+    #: capsule alone (every point-contact table before eval_v20 and the shipped weights' data:
+    #: assets/scenarios/capsule_pads.yaml). No effect under "hydroelastic", whose compliant pads touch
+    #: through patches.
+    point_pad_spheres: int = 3
     seed: int = 0
     plant: MultibodyPlantConfig = field(default_factory=_default_plant_config)
     table: TableConfig = field(default_factory=TableConfig)
@@ -102,9 +105,6 @@ class Scenario:
             raise ValueError(f"scenario.object_collision {self.object_collision!r} is not a collision mode")
         if self.point_pad_spheres == 1 or self.point_pad_spheres < 0:
             raise ValueError(f"scenario.point_pad_spheres must be 0 or >= 2, got {self.point_pad_spheres}")
-        if self.point_pad_spheres and self.contact != "point":
-            raise ValueError(f"scenario.point_pad_spheres applies to contact 'point' only (the pads are compliant "
-                             f"under {self.contact!r}); set it to 0 or use --contact point")
         if self.hand_skin not in ("pads", "all"):
             raise ValueError(f"scenario.hand_skin must be 'pads' or 'all', got {self.hand_skin!r}")
         if self.object_scale <= 0:

@@ -191,7 +191,7 @@ def MakeGraspStation(scenario: Scenario, meshcat: Meshcat | None = None) -> Gras
     hand = AddShadowHand(plant)
     model, sdf = write_object_model(scenario)
     Parser(plant, "object").AddModels(str(sdf))
-    if scenario.point_pad_spheres:  # point contact only (Scenario.validate)
+    if scenario.contact == "point" and scenario.point_pad_spheres:  # compliant pads make patches instead
         AddPadSpheres(hand, scene_graph, scenario.point_pad_spheres)
     ApplyHandCollisionFilters(hand, scene_graph)
     if scenario.contact == "point":

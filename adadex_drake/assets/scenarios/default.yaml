@@ -3,6 +3,7 @@
 object: box_00
 object_scale: 1.0
 contact: hydroelastic          # hydroelastic (compliant fingertips) | point
+point_pad_spheres: 3           # under point contact: spheres along each fingertip capsule (0: the capsule alone)
 seed: 0
 plant:
   time_step: 0.005             # s; SAP-family solver needed by the implicit PD
